@@ -1,0 +1,1 @@
+"""Benchmarks against the peers; JSON out. Run through `medpnet bench ...`."""

@@ -1,0 +1,1 @@
+"""Prefect flows: wiring only (nightly reprocess, backfill, training, deployments)."""

@@ -1,0 +1,1 @@
+"""MEDPNet registration: pure algorithms (numpy / torch / Open3D in, result dataclasses out)."""

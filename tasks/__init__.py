@@ -1,0 +1,1 @@
+"""Thin Prefect tasks over registration + storage: retries, cache keys, Ray resource options."""
