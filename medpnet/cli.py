@@ -6,6 +6,7 @@ Heavy imports (torch, open3d, prefect, ray) happen inside the commands, so `medp
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 import typer
 
@@ -19,8 +20,19 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-# One module per command group; each defines `register(app)`.
-COMMAND_MODULES = ["config", "demo"]
+# One module per command group; each defines `register(app)`. Listed in the order --help shows them.
+COMMAND_MODULES = [
+    "demo",  # the README's main job
+    "register",  # one pair or a pairs file through the whole pipeline
+    "synth",  # generated die-cast parts, scans and pairs
+    "ingest",  # inbox -> MCAP sensor logs
+    "train",  # Efficient DCP and the fusion MLP
+    "models",  # the model registry
+    "bench",  # benchmarks against the peers, JSON out
+    "report",  # benchmark tables and plots
+    "serve",  # Prefect deployments
+    "config",  # the settings
+]
 
 
 def _version(value: bool):
@@ -37,7 +49,9 @@ def _root(
 
 
 for _name in COMMAND_MODULES:
-    importlib.import_module(f"medpnet.commands.{_name}").register(app)
+    # A group whose module is not written yet is left out; an error inside an existing module still raises.
+    if importlib.util.find_spec(f"medpnet.commands.{_name}") is not None:
+        importlib.import_module(f"medpnet.commands.{_name}").register(app)
 
 
 def main() -> None:

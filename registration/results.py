@@ -44,3 +44,49 @@ class StageResult:
             if d.get(k) is None:
                 d[k] = float("inf") if k == "rmse_mm" else 0.0
         return cls(**d)
+
+
+STAGES = ("coarse", "icp", "ndt", "fused")
+
+
+@dataclass
+class RegistrationResult:
+    """The whole pipeline's answer for one pair: the fused transform plus every stage's own result."""
+
+    T_target_source: np.ndarray  # the final transform (the fused stage's)
+    fitness: float
+    rmse_mm: float
+    seconds: float  # end to end, models loaded
+    stages: dict[str, StageResult]  # keys from STAGES
+    fusion_weights: dict[str, float] = field(default_factory=dict)  # e.g. {"icp": w1, "ndt": w2, "epsilon": e}
+    model_versions: dict[str, str] = field(default_factory=dict)  # e.g. {"coarse": "...", "fusion": "..."}
+    config_fingerprint: str = ""
+    error: str | None = None
+
+    def to_json(self) -> dict:
+        """The `medpnet register` JSON: T_target_source, fitness, rmse_mm, seconds, stages, ..."""
+        return {
+            "T_target_source": se3.as_list(self.T_target_source),
+            "fitness": float(self.fitness),
+            "rmse_mm": float(self.rmse_mm) if np.isfinite(self.rmse_mm) else None,
+            "seconds": float(self.seconds),
+            "stages": {name: stage.to_json() for name, stage in self.stages.items()},
+            "fusion_weights": {k: float(v) for k, v in self.fusion_weights.items()},
+            "model_versions": dict(self.model_versions),
+            "config_fingerprint": self.config_fingerprint,
+            "error": self.error,
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> RegistrationResult:
+        return cls(
+            T_target_source=se3.from_list(d["T_target_source"]),
+            fitness=d["fitness"],
+            rmse_mm=float("inf") if d.get("rmse_mm") is None else d["rmse_mm"],
+            seconds=d["seconds"],
+            stages={k: StageResult.from_json(v) for k, v in d["stages"].items()},
+            fusion_weights=d.get("fusion_weights", {}),
+            model_versions=d.get("model_versions", {}),
+            config_fingerprint=d.get("config_fingerprint", ""),
+            error=d.get("error"),
+        )

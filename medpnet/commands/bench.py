@@ -1,0 +1,50 @@
+"""`medpnet bench fine|coarse|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
+
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+
+import typer
+
+bench_app = typer.Typer(help="Benchmarks against the peers (JSON out).", no_args_is_help=True)
+
+QUICK = typer.Option(False, "--quick", help="A small run that finishes in about two minutes.")
+OUT = typer.Option(..., "--out", help="Where to write the JSON results.")
+
+
+def _run(name: str, quick: bool, out: Path, **kwargs) -> None:
+    # Each bench module exposes run(quick: bool, out: Path, **kwargs) -> dict and writes `out` itself.
+    module = importlib.import_module(f"bench.{name}")
+    result = module.run(quick=quick, out=out, **kwargs)
+    typer.echo(json.dumps(result.get("ratios", {}), indent=2))
+    typer.echo(f"wrote {out}")
+
+
+@bench_app.command("fine")
+def fine(quick: bool = QUICK, out: Path = OUT):
+    """Tables 2 and 3 and the scale curve: multi-scale ICP and NDT vs Open3D, small_gicp and PCL."""
+    _run("fine", quick, out)
+
+
+@bench_app.command("coarse")
+def coarse(quick: bool = QUICK, out: Path = OUT):
+    """Table 1 and the attention cost: Efficient DCP vs DCP-v2, FPFH+RANSAC and FGR."""
+    _run("coarse", quick, out)
+
+
+@bench_app.command("medpnet")
+def medpnet(quick: bool = QUICK, out: Path = OUT):
+    """Table 4 and the fusion ablation: every stage and the whole pipeline vs Open3D's global pipeline."""
+    _run("medpnet", quick, out)
+
+
+@bench_app.command("flow")
+def flow(quick: bool = QUICK, out: Path = OUT):
+    """Orchestration overhead of the Prefect + Ray flow vs a plain loop, 1 vs 2 Ray workers."""
+    _run("flow", quick, out)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(bench_app, name="bench")
