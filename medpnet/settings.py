@@ -13,6 +13,8 @@ import yaml
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from storage.config import StorageConfig
+
 
 class MedpnetSettings(BaseSettings):
     """All of medpnet's settings with their defaults."""
@@ -21,6 +23,7 @@ class MedpnetSettings(BaseSettings):
 
     workdir: Path = Field(Path("medpnet-demo"), description="where the demo and local runs keep their data")
     seed: int = Field(0, description="seed for everything random that a command does not seed itself")
+    storage: StorageConfig = Field(default_factory=StorageConfig, description="MCAP archive, catalog, model registry")
 
     @classmethod
     def settings_customise_sources(
