@@ -13,6 +13,7 @@ import yaml
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from flows.config import FlowsConfig
 from storage.config import StorageConfig
 
 
@@ -24,6 +25,7 @@ class MedpnetSettings(BaseSettings):
     workdir: Path = Field(Path("medpnet-demo"), description="where the demo and local runs keep their data")
     seed: int = Field(0, description="seed for everything random that a command does not seed itself")
     storage: StorageConfig = Field(default_factory=StorageConfig, description="MCAP archive, catalog, model registry")
+    flows: FlowsConfig = Field(default_factory=FlowsConfig, description="Prefect + Ray: nightly, backfill, retraining")
 
     @classmethod
     def settings_customise_sources(
