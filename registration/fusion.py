@@ -1,0 +1,635 @@
+"""Dual channel fusion (paper section 3.4): an MLP weights the ICP and NDT transforms, the epsilon filter refines.
+
+The MLP (hidden 32-64-32) reads both channels' diagnostics and predicts the blend weight `alpha` of
+`T = interpolate(T_icp, T_ndt, alpha)` (geodesic on SE(3), so the result is always rigid; the paper's
+`W1* T1 + W2* T2` is read as W1 = 1 - alpha, W2 = alpha on the manifold). It is trained with the Huber loss
+(eq. 5) on the error of the blended transform against ground truth. The epsilon self-updating filter then
+iterates candidate corrections `T* = exp(epsilon) T` and keeps, at each step, the candidate with the lowest
+residual RMSE to the target (eq. 6, 7); each channel alone is always a candidate, so the fused result is
+never worse by that residual than the better channel.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import torch
+from pydantic import Field
+
+from registration import se3
+from registration.config import Config
+from registration.results import StageResult
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+DEFAULT_MODEL = WEIGHTS_DIR / "fusion-mlp.pt"
+
+FEATURE_NAMES = (
+    "icp_fitness",
+    "ndt_fitness",
+    "icp_converged",
+    "ndt_converged",
+    "icp_log_iterations",
+    "ndt_log_iterations",
+    "icp_log_rmse",  # the channel's own residual over the spacing, log
+    "ndt_log_rmse",
+    "icp_log_score",  # the filter's residual (same measure for both channels) over the spacing, log
+    "ndt_log_score",
+    "score_diff",  # (icp - ndt) score over the spacing: which channel fits the target better
+    "rel_rot_x",  # log-SE(3) of T_icp^-1 T_ndt: rotation (deg) ...
+    "rel_rot_y",
+    "rel_rot_z",
+    "rel_trans_x",  # ... translation over the spacing
+    "rel_trans_y",
+    "rel_trans_z",
+    "rel_rot_norm",
+    "rel_trans_norm",
+)
+
+
+class FusionConfig(Config):
+    """The fusion MLP, its training, and the epsilon filter."""
+
+    hidden: list[int] = Field(default_factory=lambda: [32, 64, 32], description="MLP hidden layers (the paper's)")
+    huber_delta_mm: float = Field(0.05, gt=0, description="Huber loss threshold on the 6-vector error (mm)")
+    n_triples: int = Field(300, ge=10, description="(ICP, NDT, GT) triples to train on")
+    epochs: int = Field(600, ge=1)
+    lr: float = Field(3e-3, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    seed: int = 0
+    use_model: bool = Field(True, description="False: equal weights (the ablation without the MLP)")
+    model_path: str | None = Field(None, description="fusion weights; None = the shipped registration/weights file")
+    # epsilon filter
+    epsilon_filter: bool = Field(True, description="refine the blend by the residual-driven epsilon filter")
+    alpha_offsets: list[float] = Field(default_factory=lambda: [-0.25, -0.1, 0.1, 0.25])
+    n_eval_points: int = Field(2000, ge=100, description="source points the filter's iterations score")
+    n_check_points: int = Field(8000, ge=100, description="source points of the final never-worse check")
+    max_target_points: int = Field(60000, ge=1000, description="target points kept for the residual surface")
+    normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
+    trunc_spacing: float = Field(4.0, gt=0, description="residual truncation, in target point spacings")
+    trunc_min_mm: float = Field(0.5, gt=0, description="residual truncation, at least this (mm)")
+    max_iterations: int = Field(10, ge=0, description="epsilon updates (Gauss-Newton proposals)")
+    pattern_rounds: int = Field(1, ge=0, description="rounds of +-step proposals on the 6 SE(3) axes")
+    step_rot_deg: float = Field(0.01, gt=0)
+    step_trans_mm: float = Field(0.01, gt=0)
+    min_fitness_ratio: float = Field(0.5, ge=0, le=1, description="below this x the better fitness: not converged")
+
+
+# ---------------------------------------------------------------------------------------------- the MLP
+
+
+class FusionMLP(torch.nn.Module):
+    """Features -> blend weight alpha in (0, 1); standardisation stored with the weights."""
+
+    def __init__(self, n_features: int, hidden: list[int]):
+        super().__init__()
+        layers: list[torch.nn.Module] = []
+        width = n_features
+        for h in hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
+            width = h
+        last = torch.nn.Linear(width, 1)
+        # Start at alpha = 0.5 (equal weights) so training measurably moves away from the baseline.
+        torch.nn.init.zeros_(last.weight)
+        torch.nn.init.zeros_(last.bias)
+        self.net = torch.nn.Sequential(*layers, last)
+        self.register_buffer("mean", torch.zeros(n_features, dtype=torch.float64))
+        self.register_buffer("std", torch.ones(n_features, dtype=torch.float64))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        z = ((x.double() - self.mean) / self.std).float()
+        return torch.sigmoid(self.net(z)).squeeze(-1).double()
+
+
+@dataclass
+class FusionModel:
+    """A trained fusion MLP with its metadata (config, data seed, metrics, created) and version."""
+
+    net: FusionMLP
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def version(self) -> str:
+        return str(self.metadata.get("version", "untrained"))
+
+    def predict_alpha(self, features: np.ndarray) -> np.ndarray:
+        """Blend weight toward NDT for each row of features (N, F) (or one row)."""
+        x = torch.as_tensor(np.atleast_2d(features), dtype=torch.float64)
+        with torch.no_grad():
+            return self.net(x).numpy()
+
+    def save(self, path: str | Path) -> Path:
+        """Write the weights (.pt, loadable with weights_only=True) and a readable .json of the metadata."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        blob = {"state_dict": state, "hidden": list(self.metadata["hidden"]), "metadata": json.dumps(self.metadata)}
+        buf = io.BytesIO()
+        torch.save(blob, buf)
+        tmp = path.with_suffix(".pt.tmp")
+        tmp.write_bytes(buf.getvalue())
+        tmp.replace(path)
+        meta_path = path.with_suffix(".json")
+        meta_tmp = meta_path.with_suffix(".json.tmp")
+        meta_tmp.write_text(json.dumps(self.metadata, indent=2) + "\n")
+        meta_tmp.replace(meta_path)
+        return path
+
+
+def load_fusion_model(path: str | Path | None = None) -> FusionModel:
+    """Load fusion weights (default: the shipped registration/weights/fusion-mlp.pt)."""
+    path = Path(path) if path is not None else DEFAULT_MODEL
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: fusion model file not found (train one with `medpnet train fusion --out {path.parent}`)"
+        )
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        metadata = json.loads(blob["metadata"])
+        net = FusionMLP(len(FEATURE_NAMES), list(blob["hidden"]))
+        net.load_state_dict(blob["state_dict"])
+    except Exception as e:  # a truncated or foreign file: say which one
+        raise ValueError(f"{path}: not a fusion model file ({type(e).__name__}: {e})") from None
+    net.eval()
+    return FusionModel(net=net, metadata=metadata)
+
+
+# ----------------------------------------------------------------------------------------- features
+
+
+def _rel_xi(T_icp: np.ndarray, T_ndt: np.ndarray) -> np.ndarray:
+    """Decoupled relative motion of the interpolation: rotation vector of R_icp^T R_ndt, t_ndt - t_icp."""
+    w = se3.log_so3(T_icp[:3, :3].T @ T_ndt[:3, :3])
+    return np.concatenate([w, T_ndt[:3, 3] - T_icp[:3, 3]])
+
+
+def fusion_features(
+    icp: StageResult, ndt: StageResult, icp_score_mm: float, ndt_score_mm: float, spacing_mm: float
+) -> np.ndarray:
+    """The MLP's input (FEATURE_NAMES): both channels' diagnostics and the relative transform between them."""
+    s = max(float(spacing_mm), 1e-6)
+
+    def log_ratio(v: float) -> float:
+        v = float(v)
+        return float(np.log(np.clip(v / s, 1e-3, 1e3))) if np.isfinite(v) else float(np.log(1e3))
+
+    xi = _rel_xi(icp.T_target_source, ndt.T_target_source)
+    rot_deg, trans = np.degrees(xi[:3]), xi[3:] / s
+    trans = np.clip(trans, -1e3, 1e3)
+    f = [
+        float(icp.fitness),
+        float(ndt.fitness),
+        float(bool(icp.converged)),
+        float(bool(ndt.converged)),
+        float(np.log1p(sum(icp.iterations))),
+        float(np.log1p(sum(ndt.iterations))),
+        log_ratio(icp.rmse_mm),
+        log_ratio(ndt.rmse_mm),
+        log_ratio(icp_score_mm),
+        log_ratio(ndt_score_mm),
+        float(np.clip((icp_score_mm - ndt_score_mm) / s, -100, 100)) if np.isfinite(icp_score_mm - ndt_score_mm) else 0,
+        *rot_deg.tolist(),
+        *trans.tolist(),
+        float(np.linalg.norm(rot_deg)),
+        float(np.linalg.norm(trans)),
+    ]
+    return np.nan_to_num(np.asarray(f, dtype=np.float64), nan=0.0, posinf=1e3, neginf=-1e3)
+
+
+@dataclass
+class FusionTriple:
+    """One training example: both channels' transforms, the ground truth, and the source's shape moments."""
+
+    features: np.ndarray  # (F,) from fusion_features
+    T_icp: np.ndarray
+    T_ndt: np.ndarray
+    T_gt: np.ndarray
+    centroid: np.ndarray  # source centroid (source frame, mm)
+    radius_mm: float  # RMS distance of the source points from their centroid
+
+
+def make_triple(
+    source: np.ndarray,
+    target: np.ndarray,
+    icp: StageResult,
+    ndt: StageResult,
+    T_gt: np.ndarray,
+    config: FusionConfig | None = None,
+) -> FusionTriple:
+    """A training triple from a real pair run through both channels (features as fuse_transforms sees them)."""
+    config = config or FusionConfig()
+    surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
+    check = sample_points(source, config.n_check_points, config.seed)
+    s_icp = surface.score(se3.apply(icp.T_target_source, check))
+    s_ndt = surface.score(se3.apply(ndt.T_target_source, check))
+    source = np.asarray(source, dtype=np.float64)
+    c = source.mean(axis=0)
+    return FusionTriple(
+        features=fusion_features(icp, ndt, s_icp, s_ndt, surface.spacing_mm),
+        T_icp=np.asarray(icp.T_target_source, dtype=np.float64),
+        T_ndt=np.asarray(ndt.T_target_source, dtype=np.float64),
+        T_gt=np.asarray(T_gt, dtype=np.float64),
+        centroid=c,
+        radius_mm=float(np.sqrt(np.mean(np.sum((source - c) ** 2, axis=1)))),
+    )
+
+
+# ---------------------------------------------------------------------------------------- training
+
+
+def _exp_so3_t(w: torch.Tensor) -> torch.Tensor:
+    """Batched Rodrigues (B, 3) -> (B, 3, 3), smooth at zero."""
+    theta = torch.linalg.norm(w, dim=-1, keepdim=True).clamp_min(1e-12)
+    k = w / theta
+    K = torch.zeros(w.shape[0], 3, 3, dtype=w.dtype)
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(1, 2)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=w.dtype).expand_as(K)
+    return eye + s * K + (1 - c) * K @ K
+
+
+class _Batch:
+    """Triples as tensors for the differentiable blend error."""
+
+    def __init__(self, triples: list[FusionTriple]):
+        self.x = torch.as_tensor(np.stack([t.features for t in triples]))
+        self.R_icp = torch.as_tensor(np.stack([t.T_icp[:3, :3] for t in triples]))
+        self.t_icp = torch.as_tensor(np.stack([t.T_icp[:3, 3] for t in triples]))
+        self.t_ndt = torch.as_tensor(np.stack([t.T_ndt[:3, 3] for t in triples]))
+        self.w_rel = torch.as_tensor(np.stack([_rel_xi(t.T_icp, t.T_ndt)[:3] for t in triples]))
+        self.R_gt = torch.as_tensor(np.stack([t.T_gt[:3, :3] for t in triples]))
+        self.t_gt = torch.as_tensor(np.stack([t.T_gt[:3, 3] for t in triples]))
+        self.c = torch.as_tensor(np.stack([t.centroid for t in triples]))
+        self.r = torch.as_tensor(np.array([t.radius_mm for t in triples]))
+
+    def error6(self, alpha: torch.Tensor) -> torch.Tensor:
+        """(B, 6) error of interpolate(T_icp, T_ndt, alpha) vs GT in mm: rotation x radius, centroid offset."""
+        R_b = self.R_icp @ _exp_so3_t(alpha[:, None] * self.w_rel)
+        t_b = (1 - alpha[:, None]) * self.t_icp + alpha[:, None] * self.t_ndt
+        E = self.R_gt.transpose(1, 2) @ R_b
+        rot = torch.stack([E[:, 2, 1] - E[:, 1, 2], E[:, 0, 2] - E[:, 2, 0], E[:, 1, 0] - E[:, 0, 1]], dim=1) / 2
+        centre = (R_b @ self.c[:, :, None]).squeeze(-1) + t_b - (self.R_gt @ self.c[:, :, None]).squeeze(-1) - self.t_gt
+        return torch.cat([rot * self.r[:, None], centre], dim=1)
+
+
+def huber_loss(error: torch.Tensor, delta: float) -> torch.Tensor:
+    """Eq. (5): 0.5 a^2 for |a| <= delta, delta (|a| - delta / 2) beyond; mean over all components."""
+    a = error.abs()
+    return torch.where(a <= delta, 0.5 * a**2, delta * (a - 0.5 * delta)).mean()
+
+
+def point_error_mm(batch: _Batch, alpha: np.ndarray | torch.Tensor) -> np.ndarray:
+    """Per-triple norm of the 6-vector error (mm): a proxy of the GT point RMSE of the blend."""
+    alpha = torch.as_tensor(np.asarray(alpha, dtype=np.float64))
+    with torch.no_grad():
+        return torch.linalg.norm(batch.error6(alpha), dim=1).numpy()
+
+
+def oracle_alpha(triple: FusionTriple, grid: int = 101) -> float:
+    """The alpha on a grid with the smallest blend error against ground truth (for diagnostics)."""
+    b = _Batch([triple] * grid)
+    return float(np.linspace(0, 1, grid)[np.argmin(point_error_mm(b, np.linspace(0, 1, grid)))])
+
+
+def train_fusion(
+    triples: list[FusionTriple],
+    config: FusionConfig | None = None,
+    held_out: list[FusionTriple] | None = None,
+    data_info: dict | None = None,
+) -> FusionModel:
+    """Fit the MLP with Adam on the Huber loss of the blend error; metrics go to the model's metadata."""
+    config = config or FusionConfig()
+    if len(triples) < 2:
+        raise ValueError(f"need at least 2 training triples, got {len(triples)}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a 32-64-32 MLP on 300 rows: threads only add contention
+    try:
+        return _train(triples, config, held_out, data_info)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(triples, config, held_out, data_info) -> FusionModel:
+    torch.manual_seed(config.seed)
+    batch = _Batch(triples)
+    net = FusionMLP(len(FEATURE_NAMES), config.hidden)
+    net.mean.copy_(batch.x.mean(0))
+    net.std.copy_(batch.x.std(0).clamp_min(1e-6))
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    losses = []
+    t0 = time.perf_counter()
+    for _ in range(config.epochs):
+        opt.zero_grad()
+        loss = huber_loss(batch.error6(net(batch.x)), config.huber_delta_mm)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    net.eval()
+    with torch.no_grad():
+        final = float(huber_loss(batch.error6(net(batch.x)), config.huber_delta_mm))
+        equal = float(
+            huber_loss(batch.error6(torch.full((len(triples),), 0.5, dtype=torch.float64)), config.huber_delta_mm)
+        )
+    metrics = {
+        "train_loss_initial": losses[0],
+        "train_loss_final": final,
+        "train_loss_equal_weights": equal,
+        "train_seconds": time.perf_counter() - t0,
+    }
+    if held_out:
+        metrics.update(evaluate_fusion(FusionModel(net), held_out, config))
+    weights_hash = hashlib.sha256(b"".join(p.detach().numpy().tobytes() for p in net.parameters())).hexdigest()[:8]
+    created = datetime.now(UTC).isoformat(timespec="seconds")
+    metadata = {
+        "version": f"fusion-mlp-{created[:10]}-{weights_hash}",
+        "created": created,
+        "hidden": list(config.hidden),
+        "features": list(FEATURE_NAMES),
+        "config": config.model_dump(mode="json"),
+        "n_train": len(triples),
+        "n_held_out": len(held_out or []),
+        "data": data_info or {},
+        "metrics": metrics,
+    }
+    return FusionModel(net=net, metadata=metadata)
+
+
+def evaluate_fusion(model: FusionModel, triples: list[FusionTriple], config: FusionConfig | None = None) -> dict:
+    """Held-out Huber loss and mean blend error of the model vs equal weights and vs each channel alone."""
+    config = config or FusionConfig()
+    batch = _Batch(triples)
+    alpha = torch.as_tensor(model.predict_alpha(batch.x.numpy()))
+    n = len(triples)
+
+    def loss(a):
+        with torch.no_grad():
+            return float(huber_loss(batch.error6(a), config.huber_delta_mm))
+
+    half, zero, one = (torch.full((n,), v, dtype=torch.float64) for v in (0.5, 0.0, 1.0))
+    return {
+        "held_out_loss": loss(alpha),
+        "held_out_loss_equal_weights": loss(half),
+        "held_out_loss_icp": loss(zero),
+        "held_out_loss_ndt": loss(one),
+        "held_out_error_mm": float(point_error_mm(batch, alpha).mean()),
+        "held_out_error_mm_equal_weights": float(point_error_mm(batch, half).mean()),
+        "held_out_error_mm_icp": float(point_error_mm(batch, zero).mean()),
+        "held_out_error_mm_ndt": float(point_error_mm(batch, one).mean()),
+    }
+
+
+# ------------------------------------------------------------------------------ residual and filter
+
+
+class ResidualSurface:
+    """The target as a point-to-plane surface for scoring candidate transforms (one kNN index, lazy normals)."""
+
+    def __init__(self, target: np.ndarray, config: FusionConfig, rng: np.random.Generator):
+        target = np.asarray(target, dtype=np.float64)
+        if len(target) > config.max_target_points:
+            target = target[rng.choice(len(target), config.max_target_points, replace=False)]
+        self.points = target
+        self.k = min(config.normal_k, len(target))
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
+        self._nns.knn_index()
+        self._normals = np.full((len(target), 3), np.nan)
+        probe = target[rng.choice(len(target), min(1000, len(target)), replace=False)]
+        _, d2 = self._knn(probe, 2)
+        self.spacing_mm = float(np.median(np.sqrt(d2[:, -1]))) if len(target) > 1 else 1.0
+        self.trunc_mm = max(config.trunc_spacing * self.spacing_mm, config.trunc_min_mm)
+
+    def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
+        return idx.numpy(), d2.numpy()
+
+    def normals(self, idx: np.ndarray) -> np.ndarray:
+        """Normals (PCA of k neighbours) of target points idx, computed once each."""
+        missing = np.unique(idx[np.isnan(self._normals[idx, 0])])
+        if len(missing):
+            nb, _ = self._knn(self.points[missing], self.k)
+            P = self.points[nb]  # (m, k, 3)
+            P = P - P.mean(axis=1, keepdims=True)
+            C = np.einsum("mki,mkj->mij", P, P)
+            _, vecs = np.linalg.eigh(C)
+            self._normals[missing] = vecs[:, :, 0]
+        return self._normals[idx]
+
+    def residuals(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Point-to-plane residuals r, point distance d, nearest target points y and their normals n."""
+        idx, d2 = self._knn(q, 1)
+        idx = idx[:, 0]
+        y, n = self.points[idx], self.normals(idx)
+        r = np.einsum("ij,ij->i", q - y, n)
+        return r, np.sqrt(d2[:, 0]), y, n
+
+    def score(self, q: np.ndarray) -> float:
+        """Truncated RMSE (mm): points off the surface (no overlap, outliers) count as the truncation distance."""
+        r, d, _, _ = self.residuals(q)
+        e = np.where(d <= self.trunc_mm, np.minimum(np.abs(r), self.trunc_mm), self.trunc_mm)
+        return float(np.sqrt(np.mean(e**2)))
+
+    def inlier_stats(self, q: np.ndarray) -> tuple[float, float]:
+        """(rmse_mm, fitness) over points within the truncation distance."""
+        r, d, _, _ = self.residuals(q)
+        inl = d <= self.trunc_mm
+        if not inl.any():
+            return float("inf"), 0.0
+        return float(np.sqrt(np.mean(r[inl] ** 2))), float(inl.mean())
+
+
+def sample_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """A fixed random subset of n points (all of them if fewer): the same seed gives the same subset."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) <= n:
+        return points
+    return points[np.random.default_rng(seed).choice(len(points), n, replace=False)]
+
+
+def _about(c: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """exp(xi) with its rotation about the point c (target frame): a well-conditioned epsilon correction."""
+    return se3.compose(se3.make_T(t=c), se3.exp_se3(xi), se3.make_T(t=-c))
+
+
+def _gauss_newton_epsilon(surface: ResidualSurface, q: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The point-to-plane Gauss-Newton correction xi (about c) from the current residuals (Huber-weighted)."""
+    r, d, _, n = surface.residuals(q)
+    inl = d <= surface.trunc_mm
+    if inl.sum() < 6:
+        return np.zeros(6)
+    r, n, p = r[inl], n[inl], q[inl] - c
+    J = np.hstack([np.cross(p, n), n])
+    k = max(1.5 * float(np.median(np.abs(r))), 1e-6)
+    w = k / np.maximum(np.abs(r), k)  # Huber weights: 1 inside k, k/|r| beyond
+    H = J.T @ (J * w[:, None]) + 1e-9 * np.eye(6)
+    return -np.linalg.solve(H, J.T @ (w * r))
+
+
+def epsilon_filter(
+    source: np.ndarray,
+    surface: ResidualSurface,
+    candidates: dict[str, np.ndarray],
+    config: FusionConfig | None = None,
+    guard: tuple[str, ...] = ("icp", "ndt"),
+    check_scores: dict[str, float] | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Self-updating filter: start from the best candidate, iterate corrections epsilon, keep the lowest residual.
+
+    Candidates are named transforms (the MLP blend, alpha variants, each channel alone). Each iteration proposes
+    epsilon corrections (the point-to-plane Gauss-Newton step and its half, then +-steps on the six SE(3) axes)
+    applied as T <- exp(epsilon) T and keeps the one with the lowest truncated residual RMSE on a source sample;
+    the step shrinks when nothing improves. A final check on a larger sample returns the best of the refined
+    transform, the start and the `guard` candidates (already scored there: `check_scores`), so the result is never
+    worse by residual than any guarded candidate (the channels).
+    """
+    config = config or FusionConfig()
+    eval_pts = sample_points(source, config.n_eval_points, config.seed + 1)
+    check_pts = sample_points(source, config.n_check_points, config.seed)
+    scores = {name: surface.score(se3.apply(T, eval_pts)) for name, T in candidates.items() if se3.is_rigid(T, 1e-4)}
+    if not scores:
+        raise ValueError("epsilon_filter: no candidate is a finite rigid transform")
+    start = min(scores, key=scores.get)
+    T, best = candidates[start], scores[start]
+    history = [best]
+    evaluations = len(scores)
+    steps = np.array([np.radians(config.step_rot_deg)] * 3 + [config.step_trans_mm] * 3)
+    it_gn = it_pat = 0
+    while it_gn < config.max_iterations:
+        q = se3.apply(T, eval_pts)
+        c = q.mean(axis=0)
+        xi = _gauss_newton_epsilon(surface, q, c)
+        improved = False
+        for scale in (1.0, 0.5):
+            T_try = _about(c, scale * xi) @ T
+            s = surface.score(se3.apply(T_try, eval_pts))
+            evaluations += 1
+            if s < best - 1e-9:
+                T, best, improved = T_try, s, True
+                break
+        it_gn += 1
+        history.append(best)
+        if not improved or np.linalg.norm(xi[3:]) < 1e-5:
+            break
+    while it_pat < config.pattern_rounds:
+        q = se3.apply(T, eval_pts)
+        c = q.mean(axis=0)
+        improved = False
+        for axis in range(6):
+            for sign in (1.0, -1.0):
+                xi = np.zeros(6)
+                xi[axis] = sign * steps[axis]
+                T_try = _about(c, xi) @ T
+                s = surface.score(se3.apply(T_try, eval_pts))
+                evaluations += 1
+                if s < best - 1e-9:
+                    T, best, improved = T_try, s, True
+        it_pat += 1
+        history.append(best)
+        if not improved:
+            steps = steps / 2
+    # The never-worse check: the refined transform against the start and the guarded candidates (the channels).
+    finals = {"epsilon": T, start: candidates[start], **{g: candidates[g] for g in guard if g in candidates}}
+    known = dict(check_scores or {})
+    final_scores = {
+        k: known[k] if k in known else surface.score(se3.apply(v, check_pts))
+        for k, v in finals.items()
+        if se3.is_rigid(v, 1e-4)
+    }
+    pick = min(final_scores, key=final_scores.get)
+    T_pick = finals[pick]
+    T_pick = se3.make_T(se3.project_to_so3(T_pick[:3, :3]), T_pick[:3, 3])
+    start_T = candidates[start]
+    eps = se3.log_se3(T_pick @ se3.invert(start_T))
+    info = {
+        "start": start,
+        "picked": pick,
+        "scores_mm": {k: float(v) for k, v in final_scores.items()},
+        "candidate_scores_mm": {k: float(v) for k, v in scores.items()},
+        "history_mm": [float(h) for h in history],
+        "evaluations": evaluations,
+        "epsilon_rot_deg": float(np.degrees(np.linalg.norm(eps[:3]))),
+        "epsilon_trans_mm": float(np.linalg.norm(eps[3:])),
+        "iterations": it_gn + it_pat,
+    }
+    return T_pick, info
+
+
+# ------------------------------------------------------------------------------------------ fusion
+
+
+def fuse_transforms(
+    source: np.ndarray,
+    target: np.ndarray,
+    icp: StageResult,
+    ndt: StageResult,
+    config: FusionConfig | None = None,
+    model: FusionModel | None = None,
+) -> StageResult:
+    """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter."""
+    t0 = time.perf_counter()
+    config = config or FusionConfig()
+    surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
+    check = sample_points(source, config.n_check_points, config.seed)
+    channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
+    valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4)}
+    if not valid:
+        return StageResult("fused", np.eye(4), message="fusion: neither channel returned a finite rigid transform")
+    ch_scores = {k: surface.score(se3.apply(T, check)) for k, T in valid.items()}
+    if len(valid) == 1:
+        alpha = 1.0 if "ndt" in valid else 0.0
+    elif config.use_model:
+        if model is None:
+            model = load_fusion_model(config.model_path)
+        feats = fusion_features(icp, ndt, ch_scores["icp"], ch_scores["ndt"], surface.spacing_mm)
+        alpha = float(model.predict_alpha(feats)[0])
+    else:
+        alpha = 0.5
+    if len(valid) == 2:
+        blend = se3.interpolate(valid["icp"], valid["ndt"], alpha)
+        candidates = {"mlp": blend, **valid}
+        for off in config.alpha_offsets:
+            a = float(np.clip(alpha + off, 0.0, 1.0))
+            candidates[f"alpha{a:.2f}"] = se3.interpolate(valid["icp"], valid["ndt"], a)
+    else:
+        blend = next(iter(valid.values()))
+        candidates = dict(valid)
+    if config.epsilon_filter:
+        T, info = epsilon_filter(source, surface, candidates, config, check_scores=ch_scores)
+    else:
+        T, info = blend, {"picked": "mlp"}
+    rmse, fitness = surface.inlier_stats(se3.apply(T, check))
+    best_fit = max(float(icp.fitness), float(ndt.fitness))
+    converged = bool(
+        (icp.converged or ndt.converged) and fitness > 0 and fitness >= config.min_fitness_ratio * min(best_fit, 1.0)
+    )
+    msg = f"alpha={alpha:.3f}, picked {info.get('picked')}"
+    if not converged:
+        msg += "; not converged: " + (
+            "neither channel converged" if not (icp.converged or ndt.converged) else "low fitness"
+        )
+    return StageResult(
+        method="fused",
+        T_target_source=T,
+        fitness=fitness,
+        rmse_mm=rmse,
+        converged=converged,
+        seconds=time.perf_counter() - t0,
+        iterations=[int(info.get("iterations", 0))],
+        message=msg,
+        extra={
+            "weights": {"icp": 1.0 - alpha, "ndt": alpha},
+            "alpha": alpha,
+            "channel_scores_mm": {k: float(v) for k, v in ch_scores.items()},
+            "spacing_mm": surface.spacing_mm,
+            "trunc_mm": surface.trunc_mm,
+            "model_version": model.version if model is not None else ("equal-weights" if not config.use_model else ""),
+            "filter": info,
+        },
+    )

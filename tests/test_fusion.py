@@ -1,0 +1,176 @@
+"""Fusion MLP + epsilon filter: rigid output, training beats equal weights, never worse than the better channel."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from registration import metrics, se3
+from registration.fusion import (
+    DEFAULT_MODEL,
+    FusionConfig,
+    FusionTriple,
+    ResidualSurface,
+    evaluate_fusion,
+    fuse_transforms,
+    fusion_features,
+    load_fusion_model,
+    make_triple,
+    sample_points,
+    train_fusion,
+)
+from registration.results import StageResult
+
+
+@pytest.fixture(scope="module")
+def views():
+    """Two overlapping views of a box-with-boss part (mm) and the ground truth between them."""
+    body = o3d.geometry.TriangleMesh.create_box(200.0, 120.0, 60.0)
+    boss = o3d.geometry.TriangleMesh.create_cylinder(25.0, 50.0).translate((60.0, 60.0, 80.0))
+    o3d.utility.random.seed(3)
+    pts = np.asarray((body + boss).sample_points_uniformly(40000).points)
+    rng = np.random.default_rng(3)
+    T_gt = se3.make_T(se3.random_rotation_per_axis(rng, 20.0), rng.uniform(-50, 50, 3))
+    target = pts[pts[:, 0] < 160.0]
+    source = se3.apply(se3.invert(T_gt), pts[pts[:, 0] > 40.0])
+    return source, target, T_gt
+
+
+def _perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans_mm: float) -> np.ndarray:
+    xi = np.concatenate([np.radians(rng.normal(0, rot_deg, 3)), rng.normal(0, trans_mm, 3)])
+    return se3.exp_se3(xi) @ T
+
+
+def _stage(name: str, T: np.ndarray, fitness=0.8, rmse=0.3, converged=True, iters=(10, 5)) -> StageResult:
+    return StageResult(name, T, fitness, rmse, converged, 0.1, list(iters))
+
+
+def _synthetic_triples(n: int, seed: int) -> list[FusionTriple]:
+    """Channel-like errors whose size shows in the diagnostics, as with real channels: worse fit, larger residual."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        T_gt = se3.make_T(se3.random_rotation_uniform(rng), rng.uniform(-200, 200, 3))
+        s_icp, s_ndt = np.exp(rng.uniform(np.log(0.005), np.log(0.5), 2))
+        T_icp = _perturb(T_gt, rng, s_icp / 100 * 57.3, s_icp)
+        T_ndt = _perturb(T_gt, rng, s_ndt / 100 * 57.3, s_ndt)
+        score = [np.sqrt(0.05**2 + (2 * s) ** 2) * rng.uniform(0.9, 1.1) for s in (s_icp, s_ndt)]
+        icp = _stage("icp", T_icp, rmse=score[0] * 1.2, iters=(10, int(rng.integers(3, 30))))
+        ndt = _stage("ndt", T_ndt, rmse=score[1] * 1.2, iters=(8, int(rng.integers(3, 30))))
+        out.append(
+            FusionTriple(
+                features=fusion_features(icp, ndt, score[0], score[1], spacing_mm=0.5),
+                T_icp=T_icp,
+                T_ndt=T_ndt,
+                T_gt=T_gt,
+                centroid=rng.uniform(-50, 50, 3),
+                radius_mm=100.0,
+            )
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained():
+    config = FusionConfig(epochs=300)
+    return train_fusion(_synthetic_triples(300, seed=0), config, held_out=_synthetic_triples(100, seed=1)), config
+
+
+def test_training_reduces_loss_and_beats_equal_weights_held_out(trained):
+    model, config = trained
+    m = model.metadata["metrics"]
+    assert m["train_loss_final"] < 0.5 * m["train_loss_initial"]
+    held = evaluate_fusion(model, _synthetic_triples(100, seed=2), config)
+    assert held["held_out_loss"] < 0.7 * held["held_out_loss_equal_weights"]
+    assert held["held_out_error_mm"] < 0.8 * held["held_out_error_mm_equal_weights"]
+    assert held["held_out_error_mm"] < min(held["held_out_error_mm_icp"], held["held_out_error_mm_ndt"])
+
+
+def test_model_round_trip_with_weights_only(trained, tmp_path):
+    model, _ = trained
+    path = model.save(tmp_path / "fusion-test.pt")
+    torch.load(path, weights_only=True)  # the file holds tensors and plain data only
+    back = load_fusion_model(path)
+    x = np.stack([t.features for t in _synthetic_triples(5, seed=4)])
+    np.testing.assert_allclose(back.predict_alpha(x), model.predict_alpha(x), atol=1e-12)
+    assert back.version == model.version and back.version.startswith("fusion-mlp-")
+    assert (tmp_path / "fusion-test.json").is_file()
+
+
+def test_missing_or_corrupt_model_file_names_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load_fusion_model(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.pt"):
+        load_fusion_model(bad)
+
+
+def test_shipped_model_loads_by_default():
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip(f"{DEFAULT_MODEL} not trained yet")
+    model = load_fusion_model()
+    assert model.version.startswith("fusion-mlp-")
+    assert {"config", "data", "metrics", "created"} <= set(model.metadata)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    seed=st.integers(0, 10_000),
+    rot_deg=st.floats(0.0, 30.0),
+    trans_mm=st.floats(0.0, 50.0),
+    alpha_model=st.booleans(),
+)
+def test_fused_transform_is_always_rigid(views, trained, seed, rot_deg, trans_mm, alpha_model):
+    source, target, T_gt = views
+    rng = np.random.default_rng(seed)
+    icp = _stage("icp", _perturb(T_gt, rng, rot_deg, trans_mm))
+    ndt = _stage("ndt", _perturb(T_gt, rng, rot_deg, trans_mm))
+    config = FusionConfig(use_model=alpha_model, n_eval_points=500, n_check_points=1000, max_iterations=2)
+    fused = fuse_transforms(source, target, icp, ndt, config, model=trained[0])
+    assert se3.is_rigid(fused.T_target_source, 1e-9)
+    w = fused.extra["weights"]
+    assert 0.0 <= w["ndt"] <= 1.0 and abs(w["icp"] + w["ndt"] - 1.0) < 1e-12
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_epsilon_filter_never_worse_than_better_channel(views, seed):
+    source, target, T_gt = views
+    rng = np.random.default_rng(seed)
+    icp = _stage("icp", _perturb(T_gt, rng, 0.2, 0.3))
+    ndt = _stage("ndt", _perturb(T_gt, rng, 0.05 * (seed + 1), 0.5))
+    config = FusionConfig(use_model=False, n_check_points=len(source))  # the check covers every source point
+    fused = fuse_transforms(source, target, icp, ndt, config)
+    surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
+    pts = sample_points(source, config.n_check_points, config.seed)
+    score = {k: surface.score(se3.apply(s.T_target_source, pts)) for k, s in (("icp", icp), ("ndt", ndt), ("f", fused))}
+    assert score["f"] <= min(score["icp"], score["ndt"]) + 1e-12
+    # Off by tenths of a millimetre, the filter closes most of the gap to the truth.
+    err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("icp", icp), ("ndt", ndt))}
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.5 * min(err.values())
+    assert fused.converged and fused.method == "fused"
+
+
+def test_one_broken_channel_falls_back_and_both_broken_is_not_converged(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(7)
+    good = _stage("icp", _perturb(T_gt, rng, 0.05, 0.05))
+    broken = _stage("ndt", np.full((4, 4), np.nan), converged=False)
+    fused = fuse_transforms(source, target, good, broken, FusionConfig(use_model=False))
+    assert se3.is_rigid(fused.T_target_source) and fused.extra["weights"]["ndt"] == 0.0
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.05
+    none = fuse_transforms(source, target, broken, broken, FusionConfig(use_model=False))
+    assert not none.converged and se3.is_rigid(none.T_target_source)
+
+
+def test_make_triple_features_match_fusion(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(5)
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.1, 0.1)), _stage("ndt", _perturb(T_gt, rng, 0.1, 0.1))
+    triple = make_triple(source, target, icp, ndt, T_gt)
+    assert triple.features.shape == (len(fusion_features(icp, ndt, 1.0, 1.0, 1.0)),)
+    assert np.all(np.isfinite(triple.features)) and 10.0 < triple.radius_mm < 200.0
