@@ -206,6 +206,7 @@ def render_preview(
 
         with atomic_path(out_png) as tmp:
             Path(tmp).write_bytes(png)
+            Path(tmp).chmod(0o644)  # mkstemp makes it private; a preview is for everyone to look at
     return png
 
 

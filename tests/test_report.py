@@ -1,0 +1,165 @@
+import json
+import re
+
+import matplotlib.image
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from bench import report
+from medpnet.cli import app
+
+MACHINE = {"cpu": "test cpu", "cores": 2}
+STARTED = "2026-12-13T14:00:00+00:00"
+
+
+def _fine() -> dict:
+    rows = []
+    for method, scale in (("multiscale_icp", 1.0), ("multiscale_ndt", 2.0), ("open3d_icp", 3.0)):
+        for cond, err in (
+            ("table2_clean", 0.01),
+            ("table2_noisy_0.1mm", 0.03),
+            ("table2_noisy_0.5mm_outliers", 0.12),
+            ("table3_rot10_clean", 0.002),
+            ("table3_rot20_clean", 0.004),
+            ("table3_rot30_clean", 0.008),
+            ("table3_trans100_clean", 0.002),
+            ("table3_trans500_clean", 0.003),
+            ("table3_trans1000_clean", 0.004),
+        ):
+            rows.append(
+                dict(
+                    method=method,
+                    condition=cond,
+                    n_points=20000,
+                    rmse_mm=err * scale,
+                    rot_err_deg=err,
+                    trans_err_mm=err,
+                    seconds=0.5 * scale,
+                    peak_mb=50.0,
+                )
+            )
+        for n in (10_000, 100_000, 1_000_000):
+            rows.append(
+                dict(
+                    method=method,
+                    condition=f"scale_{n:.0e}_clean",
+                    n_points=n,
+                    rmse_mm=0.01,
+                    seconds=scale * n / 1e5,
+                    peak_mb=n / 1e4,
+                )
+            )
+    rows.append(dict(method="pcl_ndt", condition="table2_clean", rmse_mm=None, seconds=None))  # a failed peer
+    return {"rows": rows, "ratios": {"icp_time_vs_open3d_icp": 0.33}, "machine": MACHINE, "started": STARTED}
+
+
+def _coarse() -> dict:
+    rows = [
+        dict(
+            method=m,
+            condition="table1_1024",
+            mse_r=v**2,
+            rmse_r=v,
+            mae_r=v / 2,
+            mse_t=1.0,
+            rmse_t=1.0,
+            mae_t=0.8,
+            seconds=0.2,
+        )
+        for m, v in (("efficient_dcp", 2.5), ("dcp_v2", 3.0), ("fpfh_ransac", 9.0))
+    ]
+    attention = [
+        {"attention": "efficient", "n_points": 4096, "peak_mb": 30.0},
+        {"attention": "dot", "n_points": 4096, "peak_mb": 300.0},
+    ]
+    return {
+        "rows": rows,
+        "attention": attention,
+        "ratios": {"memory_dot_vs_efficient_4096": 10.0},
+        "machine": "laptop",
+        "started": STARTED,
+    }
+
+
+def _medpnet() -> dict:
+    rows = [
+        dict(
+            method=m, condition=c, rot_rmse_deg=v * (2 if c == "noisy" else 1), rmse_mm=v / 10, recall=0.9, seconds=1.5
+        )
+        for m, v in (("efficient_dcp", 2.0), ("icp", 0.5), ("ndt", 0.6), ("mdr", 0.4), ("medpnet", 0.05))
+        for c in ("clean", "noisy")
+    ]
+    rng = np.random.default_rng(0)
+    ablation = []
+    for i in range(12):
+        icp, ndt = rng.uniform(0.01, 0.1, 2)
+        ablation.append({"pair": i, "icp_rmse_mm": icp, "ndt_rmse_mm": ndt, "fused_rmse_mm": min(icp, ndt) * 0.9})
+    return {"rows": rows, "ablation": ablation, "machine": MACHINE, "started": STARTED}
+
+
+@pytest.fixture(scope="module")
+def bench_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("bench")
+    (d / "fine.json").write_text(json.dumps(_fine()))
+    (d / "coarse.json").write_text(json.dumps(_coarse()))
+    (d / "medpnet.json").write_text(json.dumps(_medpnet()))
+    (d / "flow.json").write_text("{ not json")  # a broken file is reported, not fatal
+    return d
+
+
+@pytest.fixture(scope="module")
+def built(bench_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    return out, report.build_report(bench_dir, out)
+
+
+def test_report_has_the_paper_tables_next_to_the_measured_rows(built):
+    out, paths = built
+    md = (out / "report.md").read_text()
+    for paper_figure in ("2.196129", "1.350260", "0.092", "25.92", "0.148", "4.33", "12.47", "1.17245", "1.32954"):
+        assert paper_figure in md
+    # Measured rows with their ratio to the paper's row: ICP clean 0.01 mm vs 0.153 mm, MEDPNet 0.05 vs 1.17245 deg.
+    icp_row = next(line for line in md.splitlines() if line.startswith("| multiscale_icp | here") and "0.01 " in line)
+    assert "0.0654x" in icp_row
+    medpnet_row = next(line for line in md.splitlines() if line.startswith("| medpnet | here"))
+    assert "0.0426x" in medpnet_row
+    assert "efficient_dcp" in md and "1.14x" in md  # 2.5 / 2.196129 deg
+    # Provenance and the tolerant parts.
+    assert "test cpu" in md and STARTED in md
+    assert re.search(r"flow\.json.*not measured: unreadable", md)
+    assert "| pcl_ndt | here | not measured |" in md
+    assert "memory_dot_vs_efficient_4096" in md and "icp_time_vs_open3d_icp" in md
+
+
+def test_report_plots_are_real_pictures(built):
+    out, paths = built
+    for name in ("error_vs_initial_pose.png", "error_vs_noise.png", "scale.png", "fused_vs_channels.png"):
+        img = matplotlib.image.imread(paths[name])[..., :3]
+        assert img.shape[0] > 300 and img.shape[1] > 500
+        assert (np.abs(img - 1.0) > 0.1).any(axis=2).mean() > 0.02  # something drawn on the white page
+        assert f"figures/{name}" in (out / "report.md").read_text()
+    page = (out / "report.html").read_text()
+    assert page.count("<table>") >= 4
+    for src in re.findall(r'<img src="([^"]+)"', page):
+        assert (out / src).is_file()
+
+
+def test_report_from_an_empty_folder_says_not_measured(tmp_path):
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "bench" / "medpnet.json").write_text(
+        json.dumps({"rows": [{"method": "medpnet"}, "junk"], "ablation": 3})
+    )
+    paths = report.build_report(tmp_path / "bench", tmp_path / "out")
+    md = paths["report.md"].read_text()
+    assert md.count("not measured") > 10
+    assert "1.17245" in md  # the paper's side is always there
+    assert not list((tmp_path / "out" / "figures").glob("*.png"))
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        report.build_report(tmp_path / "nowhere", tmp_path / "out")
+
+
+def test_report_command(bench_dir, tmp_path):
+    result = CliRunner().invoke(app, ["report", str(bench_dir), "--out", str(tmp_path / "r")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "r" / "report.html").is_file() and "report.md" in result.output
