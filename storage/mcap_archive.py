@@ -541,6 +541,7 @@ def write_result_archive(
     attachments: dict[str, bytes | str | dict] | None = None,
     metrics: dict | None = None,
     pair: dict | None = None,
+    metadata: dict | None = None,
     stamp_ns: int | None = None,
     include_target: bool = True,
     compression: str = "zstd",
@@ -550,9 +551,11 @@ def write_result_archive(
     `source_points` are the raw source (source frame, mm); the archive stores them aligned by the
     result's `T_target_source`, each with its residual: `residuals` if given, else the distance to
     the nearest target point. `metrics` (e.g. ground-truth errors) and `pair` (pair id, part
-    serial, input hashes) go into the result message; `config_json` into the metadata.
+    serial, input hashes) go into the result message and the "pair" metadata record, as does
+    `metadata` (the same thing under the name the flows use); `config_json` into the metadata.
     """
     path = Path(path)
+    pair = {**(metadata or {}), **(pair or {})}
     stamp = time.time_ns() if stamp_ns is None else int(stamp_ns)
     source_points = np.asarray(source_points, dtype=np.float64)
     aligned = se3.apply(result.T_target_source, source_points)

@@ -77,6 +77,7 @@ def test_result_archive_round_trip(tmp_path, clouds):
         attachments={"calibration.json": {"T_tcp_sensor": se3.as_list(np.eye(4))}, "note.txt": "hello"},
         metrics={"rot_err_deg": 0.01, "trans_err_mm": 0.02},
         pair={"pair_id": "SN1:0-1", "part_serial": "SN1"},
+        metadata={"family": "housing"},
     )
     back, aligned, res, metadata, attachments = read_result_archive(path)
     # the result, exactly
@@ -97,7 +98,8 @@ def test_result_archive_round_trip(tmp_path, clouds):
     assert full.message["metrics"]["rot_err_deg"] == 0.01
     assert full.message["metrics"]["n_points"] == len(source)
     assert full.message["timings_s"]["icp"] == pytest.approx(0.2)
-    assert full.message["pair"]["pair_id"] == "SN1:0-1"
+    assert full.message["pair"] == {"pair_id": "SN1:0-1", "part_serial": "SN1", "family": "housing"}
+    assert metadata["pair"] == {"pair_id": "SN1:0-1", "part_serial": "SN1", "family": "housing"}
     assert json.loads(metadata["config"]["json"]) == {"icp": {"voxel_mm": 2.0}}
     assert metadata["config"]["fingerprint"] == "0123456789abcdef"
     assert metadata["model_versions"] == {"coarse": "edcp-v3", "fusion": "mlp-v2"}
@@ -134,9 +136,9 @@ def test_schemas_are_foxglove_and_plain_mcap_reads_it(tmp_path, clouds):
         assert json.loads(topics[TOPIC_RESULT].data)["type"] == "object"
         assert all(c.compression == "zstd" for c in summary.chunk_indexes)
     with open(path, "rb") as f:
-        for schema, channel, message, decoded in make_reader(
-            f, decoder_factories=[DecoderFactory()]
-        ).iter_decoded_messages(topics=[TOPIC_RESIDUALS]):
+        for *_, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=[TOPIC_RESIDUALS]
+        ):
             assert [(fl.name, fl.offset, fl.type) for fl in decoded.fields] == [
                 ("x", 0, 7),
                 ("y", 4, 7),
