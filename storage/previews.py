@@ -213,3 +213,18 @@ def render_preview(
 def preview_path(archive_path: str | os.PathLike) -> Path:
     """Where a pair's preview lives: next to its result archive, same stem, `.png`."""
     return Path(archive_path).with_suffix(".png")
+
+
+def render_archive_preview(
+    archive_path: str | os.PathLike, out_png: str | os.PathLike | None = None, config: PreviewConfig | None = None
+) -> bytes:
+    """The preview of a result archive from what it stores: aligned source with residuals, target, transform."""
+    from storage import mcap_archive
+
+    archive = mcap_archive.read_result_archive(archive_path)
+    if archive.result is None or archive.aligned_source is None or archive.target is None:
+        raise mcap_archive.ArchiveError(archive_path, "needs the result, the residual cloud and the target to preview")
+    T = archive.result.T_target_source
+    # The archive keeps the source aligned; map it back to its own frame for the "before" panel.
+    source = se3.apply(se3.invert(T), np.asarray(archive.aligned_source, dtype=np.float64))
+    return render_preview(source, archive.target, T, residuals=archive.residuals, out_png=out_png, config=config)

@@ -77,3 +77,28 @@ def test_bad_input_names_the_argument(pair):
 
 def test_preview_path_sits_next_to_the_archive(tmp_path):
     assert previews.preview_path(tmp_path / "pairs" / "p0001.mcap") == tmp_path / "pairs" / "p0001.png"
+
+
+def test_preview_travels_in_the_result_archive_and_renders_from_it(pair, rendered, tmp_path):
+    from typer.testing import CliRunner
+
+    from medpnet.cli import app
+    from registration.results import RegistrationResult, StageResult
+    from storage import mcap_archive
+
+    source, target, T_gt = pair
+    _, png, _ = rendered
+    fused = StageResult("fused", T_gt, fitness=1.0, rmse_mm=0.0, converged=True)
+    result = RegistrationResult(T_gt, fitness=1.0, rmse_mm=0.0, seconds=1.0, stages={"fused": fused})
+    archive = mcap_archive.write_result_archive(
+        tmp_path / "p0001.mcap", result, source, target, {}, attachments={"preview.png": png}
+    )
+    assert mcap_archive.read_result_archive(archive).attachments["preview.png"] == png
+
+    cli = CliRunner().invoke(app, ["preview", str(archive), "--width", "240", "--height", "180"])
+    assert cli.exit_code == 0, cli.output
+    again = previews.preview_path(archive).read_bytes()
+    for panel in _panels(again):
+        assert (np.abs(panel - 1.0) > 0.05).any(axis=2).mean() > 0.05
+    bad = CliRunner().invoke(app, ["preview", str(tmp_path / "missing.mcap")])
+    assert bad.exit_code == 2 and "missing.mcap" in bad.output

@@ -27,51 +27,49 @@ def report(
     typer.echo(f"report.md and report.html in {out}")
 
 
-def _load_result(path: Path, n_source: int):
-    """(T_target_source, residuals or None) from a result JSON or a result MCAP archive."""
+def _load_result(path: Path):
+    """T_target_source from a result JSON (`medpnet register` writes RegistrationResult.to_json())."""
     from registration import se3
     from storage.clouds import InputError
 
     if not path.is_file():
         raise InputError(path, "no such file")
-    if path.suffix.lower() == ".mcap":
-        from storage import mcap_archive  # written by the storage issue; reads our result archives
-
-        result, _aligned, residuals, *_ = mcap_archive.read_result_archive(path)
-        residuals = None if residuals is None or len(residuals) != n_source else residuals
-        return result.T_target_source, residuals
     try:
-        data = json.loads(path.read_text())
-        # `medpnet register` writes RegistrationResult.to_json(); the demo and others write at least this key.
-        T = se3.from_list(data["T_target_source"])
+        return se3.from_list(json.loads(path.read_text())["T_target_source"])
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(path, f"not a JSON result ({e})") from None
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(path, f"no 4x4 T_target_source in the result ({e})") from None
-    return T, None
 
 
 def preview(
-    source: Path = typer.Argument(..., help="Source scan (PLY, PCD, XYZ, NPY, ...), in its own frame."),
-    target: Path = typer.Argument(..., help="Target scan."),
-    result: Path = typer.Argument(..., help="Result JSON with T_target_source (from `medpnet register`), or .mcap."),
-    out: Path = typer.Option(Path("preview.png"), "--out", help="Where to write the PNG."),
+    inputs: list[Path] = typer.Argument(
+        ..., help="RESULT.mcap (a result archive holds everything), or SOURCE TARGET RESULT.json.", show_default=False
+    ),
+    out: Path = typer.Option(None, "--out", help="Where to write the PNG; default: next to the archive or result."),
     width: int = typer.Option(480, help="Width of each of the three panels (px)."),
     height: int = typer.Option(360, help="Height of each panel (px)."),
     residual_max_mm: float = typer.Option(None, help="Top of the residual colour scale (mm); default: automatic."),
 ):
     """Render a registered pair: before, after, and the aligned source coloured by residual (mm)."""
-    from storage import clouds, previews
+    from storage import clouds, mcap_archive, previews
 
+    config = previews.PreviewConfig(width_px=width, height_px=height, residual_max_mm=residual_max_mm)
     try:
-        src = clouds.read_points(source)
-        tgt = clouds.read_points(target)
-        T, residuals = _load_result(result, len(src))
-    except clouds.InputError as e:
+        if len(inputs) == 1:
+            out = out or previews.preview_path(inputs[0])
+            previews.render_archive_preview(inputs[0], out_png=out, config=config)
+        elif len(inputs) == 3:
+            source, target, result = inputs
+            out = out or previews.preview_path(result)
+            src, tgt, T = clouds.read_points(source), clouds.read_points(target), _load_result(result)
+            previews.render_preview(src, tgt, T, out_png=out, config=config)
+        else:
+            typer.echo("error: give RESULT.mcap, or SOURCE TARGET RESULT.json", err=True)
+            raise typer.Exit(2)
+    except (clouds.InputError, mcap_archive.ArchiveError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
-    config = previews.PreviewConfig(width_px=width, height_px=height, residual_max_mm=residual_max_mm)
-    previews.render_preview(src, tgt, T, residuals=residuals, out_png=out, config=config)
     typer.echo(f"wrote {out}")
 
 
