@@ -1,0 +1,216 @@
+"""Pair sampler: two neighbouring scans of one part with ground truth, following the paper's protocols.
+
+The target is view A in its sensor frame. The source is view B expressed in the target frame (`frame="target"`,
+the default) or in its own sensor frame (`frame="sensor"`), then moved by the protocol's perturbation
+(a rotation about the source centroid and a shift) so that `T_target_source` maps it back onto the target.
+With `frame="target"` the ground truth *is* the perturbation: its angle is the protocol's rotation and it moves
+the source centroid by the protocol's translation, which is what Tables 1 and 3 mean by an initial offset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from pydantic import Field, model_validator
+
+from registration import se3
+from registration.config import Config
+from registration.synthetic.parts import FAMILIES, make_part, random_size_mm
+from registration.synthetic.scanner import PartScanner, ScannerConfig
+
+# Overlap is measured on at most this many points a cloud (evenly strided): it is a statistic, not a registration.
+_OVERLAP_POINTS = 20_000
+
+
+class PairConfig(Config):
+    """How make_pair builds a pair. n_points, noise_mm and outlier_fraction override the scanner section."""
+
+    family: str | None = Field(None, description=f"one of {FAMILIES}; None picks one at random")
+    size_mm: float | None = Field(None, description="largest part extent (mm); None: log-uniform 80-800 mm")
+    n_points: int = Field(20_000, ge=100, le=20_000_000, description="points per view")
+    noise_mm: float = Field(0.0, ge=0, description="range noise sigma along the beam (mm)")
+    outlier_fraction: float = Field(0.0, ge=0, le=1, description="stray returns per surface point")
+    rotation: Literal["per_axis", "fixed", "uniform", "none"] = Field(
+        "per_axis",
+        description="per_axis: each Euler angle U[0, max_rotation_deg] (Table 1); fixed: rotation_deg "
+        "about a random axis (Table 3); uniform: Haar SO(3); none",
+    )
+    max_rotation_deg: float = Field(60.0, ge=0, le=180)
+    rotation_deg: float = Field(10.0, ge=0, le=180)
+    translation: Literal["uniform", "fixed", "none"] = Field(
+        "uniform", description="uniform: each axis U[-max, max] (Table 1); fixed: translation_mm in a random direction"
+    )
+    max_translation_mm: float = Field(150.0, ge=0)
+    translation_mm: float = Field(100.0, ge=0)
+    scale_range: tuple[float, float] = Field((1.0, 1.0), description="part scale augmentation, e.g. (0.95, 1.05)")
+    min_overlap: float = Field(0.85, ge=0, le=1, description="resample view B until this overlap is reached")
+    view_angle_deg: tuple[float, float] = Field((15.0, 35.0), description="angle between the two sensor poses")
+    max_tries: int = Field(40, ge=1, description="view B resamples before keeping the best seen")
+    frame: Literal["target", "sensor"] = Field("target", description="source before the perturbation")
+    scanner: ScannerConfig = Field(default_factory=ScannerConfig)
+
+    @model_validator(mode="after")
+    def _check(self):
+        if self.family is not None and self.family not in FAMILIES:
+            raise ValueError(f"unknown family {self.family!r}; choose one of {FAMILIES}")
+        lo, hi = self.scale_range
+        if not 0 < lo <= hi:
+            raise ValueError(f"scale_range must be 0 < low <= high, got {self.scale_range}")
+        return self
+
+
+@dataclass
+class ScanPair:
+    """A source/target pair with ground truth T_target_source (target ~ T_target_source * source)."""
+
+    source: np.ndarray
+    target: np.ndarray
+    T_target_source: np.ndarray
+    overlap: float
+    family: str
+    part_id: str
+    seed: int
+    clean_source: np.ndarray | None = None  # source rows before range noise: ground-truth point RMSE
+    clean_target: np.ndarray | None = None
+    source_outlier: np.ndarray | None = None  # (N,) bool: stray returns and clumps
+    target_outlier: np.ndarray | None = None
+    target_normals: np.ndarray | None = None  # true surface normals of the target rows (zero for outliers)
+    T_world_target_sensor: np.ndarray | None = None
+    T_world_source_sensor: np.ndarray | None = None
+    T_perturbation: np.ndarray | None = None  # the protocol's part of the ground truth
+    view_angle_deg: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def _strided(points: np.ndarray, n: int) -> np.ndarray:
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+
+
+def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+def point_spacing_mm(points: np.ndarray) -> float:
+    """Median nearest-neighbour distance: the scan's sampling pitch."""
+    d = np.asarray(_pcd(points).compute_nearest_neighbor_distance())
+    return float(np.median(d)) if len(d) else float("inf")
+
+
+def overlap_fraction(source_in_target: np.ndarray, target: np.ndarray, spacings: float = 2.0) -> float:
+    """Fraction of source points (already in the target frame) within `spacings` point spacings of the target.
+
+    Both clouds are evenly strided down to 20k points first; the spacing is measured on the strided target, so
+    the threshold follows the density that is actually compared.
+    """
+    if len(source_in_target) == 0 or len(target) == 0:
+        return 0.0
+    src, tgt = _strided(source_in_target, _OVERLAP_POINTS), _strided(target, _OVERLAP_POINTS)
+    radius = spacings * point_spacing_mm(tgt)
+    d = np.asarray(_pcd(src).compute_point_cloud_distance(_pcd(tgt)))
+    return float(np.mean(d <= radius))
+
+
+def random_perturbation(cfg: PairConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The protocol's rotation R and translation t."""
+    if cfg.rotation == "per_axis":
+        R = se3.random_rotation_per_axis(rng, cfg.max_rotation_deg)
+    elif cfg.rotation == "fixed":
+        R = se3.rotation_about_axis(se3.random_unit_vector(rng), cfg.rotation_deg)
+    elif cfg.rotation == "uniform":
+        R = se3.random_rotation_uniform(rng)
+    else:
+        R = np.eye(3)
+    if cfg.translation == "uniform":
+        t = rng.uniform(-cfg.max_translation_mm, cfg.max_translation_mm, 3)
+    elif cfg.translation == "fixed":
+        t = se3.random_unit_vector(rng) * cfg.translation_mm
+    else:
+        t = np.zeros(3)
+    return R, t
+
+
+def resolve_config(config: PairConfig | None = None, **overrides) -> PairConfig:
+    """config (or the defaults) with keyword overrides applied and validated."""
+    base = (config or PairConfig()).model_dump()
+    unknown = set(overrides) - set(PairConfig.model_fields)
+    if unknown:
+        raise ValueError(f"unknown PairConfig field(s) {sorted(unknown)}; known: {sorted(PairConfig.model_fields)}")
+    if isinstance(overrides.get("scanner"), ScannerConfig):
+        overrides["scanner"] = overrides["scanner"].model_dump()
+    return PairConfig.model_validate({**base, **overrides})
+
+
+def make_pair(seed: int, config: PairConfig | None = None, **overrides) -> ScanPair:
+    """Two neighbouring scans of one generated part, with ground truth and measured overlap; deterministic in seed."""
+    cfg = resolve_config(config, **overrides)
+    rng = np.random.default_rng(int(seed))
+    family = cfg.family or FAMILIES[int(rng.integers(len(FAMILIES)))]
+    part_seed = int(rng.integers(2**31))
+    size = cfg.size_mm if cfg.size_mm is not None else random_size_mm(rng)
+    # Scaling applies to the part, so both views see the same scaled part and the pair stays rigid.
+    size *= float(rng.uniform(*cfg.scale_range))
+    part = make_part(family, part_seed, size)
+    scanner_cfg = cfg.scanner.model_copy(
+        update={"n_points": cfg.n_points, "noise_mm": cfg.noise_mm, "outlier_fraction": cfg.outlier_fraction}
+    )
+    ps = PartScanner(part, scanner_cfg, rng)
+    T_a = ps.random_pose(rng)
+    view_a = ps.scan(T_a, rng)
+    target_surface = view_a.clean_points[~view_a.outlier]
+    # Screen candidate poses for B with a cheap visibility test on a sparse probe scan; scan at full density
+    # only candidates that pass, and accept on the overlap measured between the final clouds.
+    probe_n = min(cfg.n_points, 2000)
+    best = None  # (overlap, T_b, angle, view_b)
+    lo, hi = cfg.view_angle_deg
+    tries = 0
+    for attempt in range(cfg.max_tries):
+        tries = attempt + 1
+        # After half the tries, move the poses closer: some views of some parts never reach the overlap apart.
+        shrink = 1.0 if attempt < cfg.max_tries // 2 else 0.5
+        angle = float(rng.uniform(lo, hi)) * shrink
+        T_b = ps.neighbour_pose(T_a, angle, rng)
+        probe = ps.scan(T_b, rng, n_points=probe_n)
+        estimate = ps.visible_fraction(T_a, se3.apply(T_b, probe.clean_points[~probe.outlier]))
+        if best is not None and estimate < max(cfg.min_overlap, best[0]):
+            continue
+        view_b = ps.scan(T_b, rng)
+        T_ab = se3.invert(T_a) @ T_b
+        ov = overlap_fraction(se3.apply(T_ab, view_b.clean_points[~view_b.outlier]), target_surface)
+        if best is None or ov > best[0]:
+            best = (ov, T_b, angle, view_b)
+        if ov >= cfg.min_overlap:
+            break
+    overlap, T_b, angle, view_b = best
+    T_ab = se3.invert(T_a) @ T_b  # sensor B -> sensor A
+    T_base = np.eye(4) if cfg.frame == "target" else T_ab
+    base_pts = se3.apply(T_ab @ se3.invert(T_base), view_b.points)
+    base_clean = se3.apply(T_ab @ se3.invert(T_base), view_b.clean_points)
+    surface = ~view_b.outlier
+    R, t = random_perturbation(cfg, rng)
+    c = base_clean[surface].mean(axis=0) if surface.any() else np.zeros(3)
+    T_pert = se3.make_T(R, c + t - R @ c)  # rotate about the centroid, then shift by t
+    T_pert_inv = se3.invert(T_pert)
+    return ScanPair(
+        source=se3.apply(T_pert_inv, base_pts),
+        target=view_a.points,
+        T_target_source=T_base @ T_pert,
+        overlap=overlap,
+        family=family,
+        part_id=part.part_id,
+        seed=int(seed),
+        clean_source=se3.apply(T_pert_inv, base_clean),
+        clean_target=view_a.clean_points,
+        source_outlier=view_b.outlier,
+        target_outlier=view_a.outlier,
+        target_normals=view_a.normals,
+        T_world_target_sensor=T_a,
+        T_world_source_sensor=T_b,
+        T_perturbation=T_pert,
+        view_angle_deg=angle,
+        extra={"size_mm": float(part.params["size_mm"]), "tries": tries, "part_params": part.params},
+    )

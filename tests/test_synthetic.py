@@ -1,0 +1,121 @@
+"""Synthetic parts, scanner and pairs: watertight meshes, exact ground truth, measured overlap, determinism."""
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from registration import metrics, se3
+from registration.synthetic import (
+    FAMILIES,
+    PairConfig,
+    ScannerConfig,
+    make_pair,
+    make_part,
+    overlap_fraction,
+    point_spacing_mm,
+    scan_views,
+)
+
+reg = o3d.pipelines.registration
+
+
+def _euler_genus(vertices: np.ndarray, triangles: np.ndarray) -> int:
+    # Closed 2-manifold: every edge has two faces, so E = 3F/2 and V - E + F = 2 - 2g.
+    return (2 - (len(vertices) - len(triangles) * 3 // 2 + len(triangles))) // 2
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_parts_are_watertight_with_the_expected_holes(family):
+    for seed in range(3):
+        part = make_part(family, seed)
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(part.vertices), o3d.utility.Vector3iVector(part.triangles.astype(np.int32))
+        )
+        assert mesh.is_edge_manifold(allow_boundary_edges=False)
+        assert mesh.is_vertex_manifold()
+        assert mesh.is_orientable()
+        expected = part.params["expected_genus"]
+        assert expected >= 1, "every family has through-holes"
+        assert part.params["genus"] == expected
+        assert _euler_genus(part.vertices, part.triangles) == expected
+        assert 80.0 <= part.params["size_mm"] <= 800.0
+        assert np.isclose(np.ptp(part.vertices, axis=0).max(), part.params["size_mm"])
+
+
+def test_part_size_and_seed():
+    a, b = make_part("bracket", 4, size_mm=250.0), make_part("bracket", 4, size_mm=250.0)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.triangles, b.triangles)
+    assert np.isclose(np.ptp(a.vertices, axis=0).max(), 250.0)
+    assert not np.array_equal(make_part("bracket", 5, size_mm=250.0).vertices, a.vertices)
+    with pytest.raises(ValueError, match="unknown part family"):
+        make_part("teapot", 0)
+
+
+def _robust_icp(pair, start: np.ndarray) -> np.ndarray:
+    """Point-to-plane ICP on the clean clouds with the scanner's true normals and a Tukey kernel."""
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair.clean_source))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pair.clean_target))
+    tgt.normals = o3d.utility.Vector3dVector(pair.target_normals)
+    sp = point_spacing_mm(pair.clean_target)
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(0.3 * sp))
+    return reg.registration_icp(
+        src, tgt, 2 * sp, start, est, reg.ICPConvergenceCriteria(1e-12, 1e-12, 100)
+    ).transformation
+
+
+@pytest.mark.parametrize("seed", [0, 1, 4])
+def test_ground_truth_is_a_fixed_point_of_icp(seed):
+    pair = make_pair(seed, size_mm=200.0)
+    assert se3.is_rigid(pair.T_target_source)
+    T = _robust_icp(pair, pair.T_target_source)
+    assert metrics.gt_point_rmse_mm(pair.clean_source, T, pair.T_target_source) < 0.01
+    # And from a start 0.1 mm / 0.05 deg off, ICP comes back to the ground truth.
+    nudged = pair.T_target_source @ se3.exp_se3([0.0005, -0.0005, 0.0003, 0.1, -0.1, 0.1])
+    T = _robust_icp(pair, nudged)
+    assert metrics.gt_point_rmse_mm(pair.clean_source, T, pair.T_target_source) < 0.01
+
+
+def test_pair_defaults_reach_the_papers_overlap_and_follow_the_protocol():
+    for seed in range(3):
+        pair = make_pair(seed, n_points=5000)
+        assert pair.overlap >= 0.85
+        assert len(pair.source) == len(pair.clean_source) == 5000
+        assert pair.family in FAMILIES
+        z, y, x = se3.euler_zyx_from_matrix(pair.T_target_source[:3, :3])
+        assert all(-1e-6 <= a <= 60.0 + 1e-6 for a in (z, y, x))
+    fixed = make_pair(7, n_points=3000, rotation="fixed", rotation_deg=20.0, translation="fixed", translation_mm=500.0)
+    assert np.isclose(se3.rotation_angle_deg(fixed.T_target_source[:3, :3]), 20.0)
+    shift = fixed.clean_source.mean(axis=0) - se3.apply(fixed.T_target_source, fixed.clean_source).mean(axis=0)
+    assert np.isclose(np.linalg.norm(shift), 500.0, atol=1e-6)
+
+
+def test_same_seed_same_pair_bitwise():
+    cfg = PairConfig(n_points=3000, noise_mm=0.1, outlier_fraction=0.02)
+    a, b = make_pair(11, cfg), make_pair(11, cfg)
+    for name in ("source", "target", "T_target_source", "clean_source"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.overlap == b.overlap and a.part_id == b.part_id
+    assert not np.array_equal(make_pair(12, cfg).source, a.source)
+
+
+def test_overlap_is_measured():
+    view = scan_views(make_part("cover", 3, size_mm=200.0), 1, ScannerConfig(n_points=4000), np.random.default_rng(0))
+    pts = view[0].points
+    assert overlap_fraction(pts, pts) == 1.0
+    left, right = pts[pts[:, 0] < np.median(pts[:, 0]) - 5], pts[pts[:, 0] > np.median(pts[:, 0]) + 5]
+    assert overlap_fraction(left, right) < 0.02
+    half = pts[pts[:, 0] < np.median(pts[:, 0])]
+    assert abs(overlap_fraction(pts, half) - 0.5) < 0.05
+
+
+def test_noise_and_outliers_are_where_they_say():
+    pair = make_pair(3, n_points=4000, noise_mm=0.2, outlier_fraction=0.05, rotation="none", translation="none")
+    inl = ~pair.source_outlier
+    assert pair.source_outlier.sum() == round(0.05 * inl.sum())
+    d = np.linalg.norm(pair.source[inl] - pair.clean_source[inl], axis=1)
+    assert 0.1 < np.sqrt(np.mean(d**2)) < 0.3
+    # Range noise is along the beam: sensor origin, clean and noisy points are collinear (target is view A).
+    v = pair.target[~pair.target_outlier]
+    c = pair.clean_target[~pair.target_outlier]
+    cross = np.linalg.norm(np.cross(v, c), axis=1) / np.linalg.norm(c, axis=1)
+    assert cross.max() < 1e-6
