@@ -13,16 +13,12 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 from pydantic import Field, model_validator
 
 from registration import se3
 from registration.config import Config
 from registration.synthetic.parts import FAMILIES, make_part, random_size_mm
-from registration.synthetic.scanner import PartScanner, ScannerConfig
-
-# Overlap is measured on at most this many points a cloud (evenly strided): it is a statistic, not a registration.
-_OVERLAP_POINTS = 20_000
+from registration.synthetic.scanner import PartScanner, ScannerConfig, transform
 
 
 class PairConfig(Config):
@@ -85,36 +81,6 @@ class ScanPair:
     extra: dict = field(default_factory=dict)
 
 
-def _strided(points: np.ndarray, n: int) -> np.ndarray:
-    if len(points) <= n:
-        return points
-    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
-
-
-def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
-
-
-def point_spacing_mm(points: np.ndarray) -> float:
-    """Median nearest-neighbour distance: the scan's sampling pitch."""
-    d = np.asarray(_pcd(points).compute_nearest_neighbor_distance())
-    return float(np.median(d)) if len(d) else float("inf")
-
-
-def overlap_fraction(source_in_target: np.ndarray, target: np.ndarray, spacings: float = 2.0) -> float:
-    """Fraction of source points (already in the target frame) within `spacings` point spacings of the target.
-
-    Both clouds are evenly strided down to 20k points first; the spacing is measured on the strided target, so
-    the threshold follows the density that is actually compared.
-    """
-    if len(source_in_target) == 0 or len(target) == 0:
-        return 0.0
-    src, tgt = _strided(source_in_target, _OVERLAP_POINTS), _strided(target, _OVERLAP_POINTS)
-    radius = spacings * point_spacing_mm(tgt)
-    d = np.asarray(_pcd(src).compute_point_cloud_distance(_pcd(tgt)))
-    return float(np.mean(d <= radius))
-
-
 def random_perturbation(cfg: PairConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The protocol's rotation R and translation t."""
     if cfg.rotation == "per_axis":
@@ -161,49 +127,26 @@ def make_pair(seed: int, config: PairConfig | None = None, **overrides) -> ScanP
     ps = PartScanner(part, scanner_cfg, rng)
     T_a = ps.random_pose(rng)
     view_a = ps.scan(T_a, rng)
-    target_surface = view_a.clean_points[~view_a.outlier]
-    # Screen candidate poses for B with a cheap visibility test on a sparse probe scan; scan at full density
-    # only candidates that pass, and accept on the overlap measured between the final clouds.
-    probe_n = min(cfg.n_points, 2000)
-    best = None  # (overlap, T_b, angle, view_b)
-    lo, hi = cfg.view_angle_deg
-    tries = 0
-    for attempt in range(cfg.max_tries):
-        tries = attempt + 1
-        # After half the tries, move the poses closer: some views of some parts never reach the overlap apart.
-        shrink = 1.0 if attempt < cfg.max_tries // 2 else 0.5
-        angle = float(rng.uniform(lo, hi)) * shrink
-        T_b = ps.neighbour_pose(T_a, angle, rng)
-        probe = ps.scan(T_b, rng, n_points=probe_n)
-        estimate = ps.visible_fraction(T_a, se3.apply(T_b, probe.clean_points[~probe.outlier]))
-        if best is not None and estimate < max(cfg.min_overlap, best[0]):
-            continue
-        view_b = ps.scan(T_b, rng)
-        T_ab = se3.invert(T_a) @ T_b
-        ov = overlap_fraction(se3.apply(T_ab, view_b.clean_points[~view_b.outlier]), target_surface)
-        if best is None or ov > best[0]:
-            best = (ov, T_b, angle, view_b)
-        if ov >= cfg.min_overlap:
-            break
-    overlap, T_b, angle, view_b = best
+    view_b, overlap, angle, tries = ps.next_view(view_a, rng, cfg.view_angle_deg, cfg.min_overlap, cfg.max_tries)
+    T_b = view_b.T_world_sensor
     T_ab = se3.invert(T_a) @ T_b  # sensor B -> sensor A
     T_base = np.eye(4) if cfg.frame == "target" else T_ab
-    base_pts = se3.apply(T_ab @ se3.invert(T_base), view_b.points)
-    base_clean = se3.apply(T_ab @ se3.invert(T_base), view_b.clean_points)
+    base_pts = transform(T_ab @ se3.invert(T_base), view_b.points)
+    base_clean = transform(T_ab @ se3.invert(T_base), view_b.clean_points)
     surface = ~view_b.outlier
     R, t = random_perturbation(cfg, rng)
     c = base_clean[surface].mean(axis=0) if surface.any() else np.zeros(3)
     T_pert = se3.make_T(R, c + t - R @ c)  # rotate about the centroid, then shift by t
     T_pert_inv = se3.invert(T_pert)
     return ScanPair(
-        source=se3.apply(T_pert_inv, base_pts),
+        source=transform(T_pert_inv, base_pts),
         target=view_a.points,
         T_target_source=T_base @ T_pert,
         overlap=overlap,
         family=family,
         part_id=part.part_id,
         seed=int(seed),
-        clean_source=se3.apply(T_pert_inv, base_clean),
+        clean_source=transform(T_pert_inv, base_clean),
         clean_target=view_a.clean_points,
         source_outlier=view_b.outlier,
         target_outlier=view_a.outlier,

@@ -17,6 +17,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
+from registration.synthetic.overlap import overlap_fraction
 from registration.synthetic.parts import PartMesh
 
 # Rays are cast in chunks so a 1e7-point view does not hold every ray and hit record in memory at once.
@@ -54,6 +55,16 @@ class View:
     clean_points: np.ndarray  # the same rows before range noise (stray returns and clumps are their own truth)
     outlier: np.ndarray  # (N,) bool: stray returns and clumps, not on the part's surface
     normals: np.ndarray | None = None  # (N, 3) true surface normals facing the sensor (zero for outliers)
+
+
+def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """se3.apply without BLAS: an (N,3)x(3,3) matmul through a threaded BLAS is several times slower here."""
+    return np.einsum("ij,nj->ni", T[:3, :3], points) + T[:3, 3]
+
+
+def rotate_rows(points: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """points @ R without BLAS."""
+    return np.einsum("nj,ji->ni", points, R)
 
 
 def look_at(position: np.ndarray, target: np.ndarray, roll_deg: float = 0.0) -> np.ndarray:
@@ -106,6 +117,44 @@ class PartScanner:
         d_new = se3.rotation_about_axis(axis, angle_deg) @ d
         return self._pose_from_direction(d_new, rng.uniform(-20, 20), rng, reference=T_world_sensor)
 
+    def next_view(
+        self,
+        previous: View,
+        rng: np.random.Generator,
+        angle_range_deg: tuple[float, float],
+        min_overlap: float = 0.0,
+        max_tries: int = 40,
+    ) -> tuple[View, float, float, int]:
+        """The robot's next scan, resampled until it overlaps `previous` by min_overlap: (view, overlap, angle, tries).
+
+        Candidate poses are screened by a visibility test on a sparse probe scan; only candidates that pass are
+        scanned at full density, and the overlap that decides (and is returned) is measured on the final clouds.
+        If no pose reaches min_overlap, the best one seen is returned.
+        """
+        T_prev = previous.T_world_sensor
+        prev_surface = previous.clean_points[~previous.outlier]
+        probe_n = min(self.config.n_points, 2000)
+        best = None  # (overlap, view, angle)
+        lo, hi = angle_range_deg
+        tries = 0
+        for attempt in range(max_tries):
+            tries = attempt + 1
+            # After half the tries, move closer: some views of some parts never reach the overlap further apart.
+            angle = float(rng.uniform(lo, hi)) * (1.0 if attempt < max_tries // 2 else 0.5)
+            T = self.neighbour_pose(T_prev, angle, rng)
+            probe = self.scan(T, rng, n_points=probe_n)
+            estimate = self.visible_fraction(T_prev, transform(T, probe.clean_points[~probe.outlier]))
+            if best is not None and estimate < max(min_overlap, best[0]):
+                continue
+            view = self.scan(T, rng)
+            T_prev_new = se3.invert(T_prev) @ T
+            ov = overlap_fraction(transform(T_prev_new, view.clean_points[~view.outlier]), prev_surface)
+            if best is None or ov > best[0]:
+                best = (ov, view, angle)
+            if ov >= min_overlap:
+                break
+        return best[1], best[0], best[2], tries
+
     def _pose_from_direction(self, direction, roll_deg, rng, reference=None) -> np.ndarray:
         c = self.config
         aim = se3.random_unit_vector(rng) * rng.uniform(0, c.look_jitter) * self.radius
@@ -122,7 +171,7 @@ class PartScanner:
 
     def _window(self, T_world_sensor: np.ndarray) -> tuple[float, float, float, float]:
         """(u0, u1, v0, v1): the part's extent in tan-angle image coordinates, so no ray is wasted on the void."""
-        p = se3.apply(se3.invert(T_world_sensor), self.part.vertices)
+        p = transform(se3.invert(T_world_sensor), self.part.vertices)
         z = np.maximum(p[:, 2], 1e-6 * self.radius)
         u, v = p[:, 0] / z, p[:, 1] / z
         pad_u, pad_v = 0.01 * (u.max() - u.min()), 0.01 * (v.max() - v.min())
@@ -146,7 +195,7 @@ class PartScanner:
             return 0.0
         rel = world_points - T_world_sensor[:3, 3]
         rng_mm = np.linalg.norm(rel, axis=1)
-        dirs_s = (rel / rng_mm[:, None]) @ T_world_sensor[:3, :3]  # into the sensor frame
+        dirs_s = rotate_rows(rel / rng_mm[:, None], T_world_sensor[:3, :3])  # into the sensor frame
         t, normals = self._cast(T_world_sensor, dirs_s)
         tol = 1e-3 * self.radius + 1e-4 * rng_mm
         seen = np.isfinite(t) & (np.abs(t - rng_mm) < tol) & (dirs_s[:, 2] > 0)
@@ -160,16 +209,17 @@ class PartScanner:
         n_all = np.empty((len(dirs), 3), dtype=np.float64)
         for s in range(0, len(dirs), _CHUNK_RAYS):
             d = dirs[s : s + _CHUNK_RAYS]
-            rays = np.concatenate([np.broadcast_to(o, d.shape), d @ R.T], axis=1).astype(np.float32)
+            d_w = rotate_rows(d, R.T)
+            rays = np.concatenate([np.broadcast_to(o, d.shape), d_w], axis=1).astype(np.float32)
             hit = self.scene.cast_rays(o3d.core.Tensor(rays))
             t = hit["t_hit"].numpy().astype(np.float64)
             ok = np.isfinite(t)
             face = hit["primitive_ids"].numpy()[ok].astype(np.int64)
             n_w = self._face_normals[face]
-            d_w = d[ok] @ R.T
-            t[ok] = (self._face_offsets[face] - n_w @ o) / np.sum(n_w * d_w, axis=1)
+            d_w = d_w[ok]
+            t[ok] = (self._face_offsets[face] - np.einsum("ij,j->i", n_w, o)) / np.einsum("ij,ij->i", n_w, d_w)
             n = np.zeros((len(d), 3))
-            n[ok] = n_w @ R  # world -> sensor: R^T n
+            n[ok] = rotate_rows(n_w, R)  # world -> sensor: R^T n
             t_all[s : s + len(d)] = t
             n_all[s : s + len(d)] = n
         return t_all, n_all
@@ -199,7 +249,7 @@ class PartScanner:
         keep = rng.random(len(t)) < self._keep_probability(cos_inc)
         clean = dirs * t[:, None]
         if len(self.shiny_centres):
-            world = se3.apply(T_world_sensor, clean)
+            world = transform(T_world_sensor, clean)
             r2 = (c.shiny_radius * self.radius) ** 2
             on_shiny = np.zeros(len(t), dtype=bool)
             for centre in self.shiny_centres:
@@ -236,14 +286,22 @@ class PartScanner:
 
 
 def scan_views(
-    part: PartMesh, n_views: int, scanner: ScannerConfig | None = None, rng: np.random.Generator | None = None
+    part: PartMesh,
+    n_views: int,
+    scanner: ScannerConfig | None = None,
+    rng: np.random.Generator | None = None,
+    min_overlap: float = 0.0,
+    max_tries: int = 40,
 ) -> list[View]:
-    """n_views scans along a robot path around the part: each pose view_step_deg from the one before."""
+    """n_views scans along a robot path around the part, each view_step_deg from the one before.
+
+    With min_overlap > 0 each next pose is resampled until it overlaps the previous view that much.
+    """
     if n_views < 1:
         raise ValueError(f"n_views must be at least 1, got {n_views}")
     rng = rng if rng is not None else np.random.default_rng(0)
     ps = PartScanner(part, scanner, rng)
-    poses = [ps.random_pose(rng)]
+    views = [ps.scan(ps.random_pose(rng), rng)]
     for _ in range(n_views - 1):
-        poses.append(ps.neighbour_pose(poses[-1], rng.uniform(*ps.config.view_step_deg), rng))
-    return [ps.scan(T, rng) for T in poses]
+        views.append(ps.next_view(views[-1], rng, ps.config.view_step_deg, min_overlap, max_tries)[0])
+    return views
