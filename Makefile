@@ -8,7 +8,7 @@ SYSSTAMP := /var/lib/medpnet-sysdeps
 SYS_PKGS := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers
 WORKDIR ?= medpnet-demo
 
-.PHONY: setup sysdeps demo test lint bench-quick clean
+.PHONY: setup sysdeps demo test lint bench-quick report clean
 
 setup: sysdeps $(STAMP)
 
@@ -40,6 +40,10 @@ test: setup
 
 lint: setup
 	$(BIN)/ruff check .
+
+# The benchmark report (paper tables beside the measured rows, plots) from the committed bench JSON.
+report: setup
+	$(BIN)/medpnet report bench/results --out docs/report
 
 bench-quick: setup
 	mkdir -p out/bench

@@ -146,7 +146,8 @@ def fmt(v, digits: int = 4) -> str:
         return v
     if isinstance(v, bool):
         return str(v)
-    v = float(v)
+    if not isinstance(v, int | float):
+        return json.dumps(v, default=str)[:80]  # a nested record: shown, not interpreted
     if not math.isfinite(v):
         return str(v)
     if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e6):
@@ -170,10 +171,15 @@ def aggregate(rows: Iterable[dict], key: str, how: str = "mean") -> float | None
     return statistics.median(vals) if how == "median" else statistics.fmean(vals)
 
 
+def _hashable(v):
+    return v if v is None or isinstance(v, str | int | float) else json.dumps(v, default=str)
+
+
 def group(rows: Iterable[dict], *keys: str) -> dict[tuple, list[dict]]:
     out: dict[tuple, list[dict]] = {}
     for r in rows:
-        out.setdefault(tuple(r.get(k) for k in keys), []).append(r)
+        key = tuple(_hashable(r.get(k)) for k in keys)
+        out.setdefault(key, []).append(r)
     return out
 
 
@@ -481,6 +487,11 @@ def _plt():
     return plt
 
 
+def _legend(ax, **kwargs) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def _positive(points):
     return [(x, y) for x, y in points if y > 0]
 
@@ -508,7 +519,7 @@ def plot_initial_pose(fine: BenchFile, path: Path) -> bool:
         ax.set_xlabel(xlabel)
         ax.set_ylabel("ground-truth point RMSE (mm)")
         ax.grid(True, which="both", alpha=0.3)
-    axes[0].legend(fontsize=7)
+    _legend(axes[0], fontsize=7)
     fig.suptitle("Error vs initial pose (table 3 protocol)")
     fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
     _footer(fig, "Measured: fine registration from clean pairs offset by a fixed rotation or translation", fine)
@@ -546,7 +557,7 @@ def plot_noise(fine: BenchFile, path: Path) -> bool:
     ax.set_xlabel("noise sigma (mm); triangles: with stray returns")
     ax.set_ylabel("ground-truth point RMSE (mm)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncols=2)
+    _legend(ax, fontsize=7, ncols=2)
     ax.set_title("Error vs noise (table 2 protocol)")
     fig.get_layout_engine().set(rect=(0, 0.06, 1, 0.94))
     _footer(fig, "Measured: fine registration of clean and noisy pairs", fine)
@@ -580,7 +591,7 @@ def plot_scale(fine: BenchFile, path: Path) -> bool:
     if not drew:
         plt.close(fig)
         return False
-    axes[0].legend(fontsize=7)
+    _legend(axes[0], fontsize=7)
     fig.suptitle("Time and memory vs number of points")
     fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
     _footer(fig, "Measured: one pair per size, peak memory as the fine bench records it", fine)
@@ -643,7 +654,7 @@ def plot_ablation(med: BenchFile, path: Path) -> bool:
     axes[0].set_yscale("log")
     axes[0].set_xlabel("pair")
     axes[0].set_ylabel(metric or "error")
-    axes[0].legend(fontsize=8)
+    _legend(axes[0], fontsize=8)
     axes[0].set_title("each channel and the fused result, per pair")
     best, fused = [], []
     for e in entries:
@@ -657,7 +668,7 @@ def plot_ablation(med: BenchFile, path: Path) -> bool:
         axes[1].plot([lo, hi], [lo, hi], "k--", lw=1, label="fused = better channel")
         share = sum(f <= b * (1 + 1e-9) for f, b in zip(fused, best, strict=True)) / len(best)
         axes[1].set_title(f"fused no worse than the better channel\non {share:.0%} of {len(best)} pairs", fontsize=11)
-        axes[1].legend(fontsize=8)
+        _legend(axes[1], fontsize=8)
     axes[1].set_xlabel(f"better channel's {metric or 'error'}")
     axes[1].set_ylabel(f"fused {metric or 'error'}")
     for ax in axes:
