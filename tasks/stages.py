@@ -1,0 +1,227 @@
+"""Thin Prefect tasks over registration + storage: one per stage of a pair, plus archive + catalog.
+
+Every task takes the small `RunSpec` (config, model versions, where results go) and the pair's arrays
+(a `PairData`, which prefect_ray hands over as a Ray object ref, so it travels through Ray's object store).
+Prefect caching is off (NO_CACHE): a pair is skipped by its catalog key (content hashes + config
+fingerprint + model versions), which also holds across nights, unlike Prefect's default run-scoped key.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from prefect import task
+from prefect.cache_policies import NO_CACHE
+from pydantic import BaseModel
+
+from registration import metrics, se3
+from registration.results import RegistrationResult, StageResult
+from storage.clouds import InputError
+from tasks.pairs import PairData, PairRef, load_pair
+
+
+class RunSpec(BaseModel):
+    """What every task of one run needs besides the pair: small, so Prefect's pickled context stays small."""
+
+    pipeline_config: dict  # PipelineConfig.model_dump(mode="json")
+    config_fingerprint: str
+    model_versions: dict[str, str]
+    catalog_path: str
+    archive_root: str
+    lease_s: float = 3600.0
+
+    def key(self, ref: PairRef):
+        """The catalog key of a pair under this run's config and models."""
+        from storage.catalog import PairKey
+
+        return PairKey.make(ref.source_hash, ref.target_hash, self.config_fingerprint, self.model_versions)
+
+
+def _not_bad_input(task, task_run, state) -> bool:
+    """Retry transient errors only: a corrupt or missing scan fails the same way every time."""
+    try:
+        state.result()
+    except InputError:
+        return False
+    except Exception:
+        return True
+    return True
+
+
+def stage_task(name: str):
+    """Prefect task options shared by the stages; retries are set per run from FlowsConfig."""
+    return task(
+        name=name,
+        cache_policy=NO_CACHE,
+        persist_result=False,
+        retry_condition_fn=_not_bad_input,
+        task_run_name=f"{name} {{pair_name}}",
+    )
+
+
+@functools.lru_cache(maxsize=4)
+def _pipeline(config_json: str):
+    from registration.pipeline import PipelineConfig, load_models
+
+    config = PipelineConfig.model_validate_json(config_json)
+    return config, load_models(config)
+
+
+def pipeline_for(spec: RunSpec):
+    """(PipelineConfig, Models) of this run, loaded once per worker process."""
+    import json
+
+    # Ray workers start with OMP_NUM_THREADS=1; give torch/Open3D the CPUs Ray reserved for the task.
+    threads = max(1, int(float(os.environ.get("OMP_NUM_THREADS", "1"))))
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:  # pragma: no cover - torch is a dependency
+        pass
+    return _pipeline(json.dumps(spec.pipeline_config, sort_keys=True))
+
+
+@stage_task("load-pair")
+def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData:
+    """Read both scans of the pair (InputError names a bad file) and check them as the pipeline does."""
+    pair = load_pair(ref)
+    min_points = int(spec.pipeline_config.get("min_points", 3))
+    for path, points in ((ref.source_path, pair.source), (ref.target_path, pair.target)):
+        if len(points) < min_points:
+            raise InputError(path, f"only {len(points)} points, at least {min_points} are needed to register")
+    return pair
+
+
+@stage_task("coarse")
+def coarse_task(pair: PairData, spec: RunSpec, pair_name: str = "") -> StageResult:
+    """Efficient DCP, FPFH+RANSAC and the robot-pose prior; keeps the hypothesis that verifies best."""
+    from registration.coarse import coarse_align
+
+    config, models = pipeline_for(spec)
+    return coarse_align(
+        pair.source, pair.target, config.coarse, model=models.coarse, prior_T_target_source=pair.prior_T_target_source
+    )
+
+
+@stage_task("icp")
+def icp_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_name: str = "") -> StageResult:
+    """Multi-scale ICP seeded with the coarse transform (None: the pair's prior, for training triples)."""
+    from registration.icp import multiscale_icp
+
+    config, _ = pipeline_for(spec)
+    return multiscale_icp(pair.source, pair.target, _seed(pair, coarse), config.icp)
+
+
+@stage_task("ndt")
+def ndt_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_name: str = "") -> StageResult:
+    """Multi-scale NDT seeded with the coarse transform (None: the pair's prior, for training triples)."""
+    from registration.ndt import multiscale_ndt
+
+    config, _ = pipeline_for(spec)
+    return multiscale_ndt(pair.source, pair.target, _seed(pair, coarse), config.ndt)
+
+
+def _seed(pair: PairData, coarse: StageResult | None) -> np.ndarray:
+    if coarse is not None:
+        return coarse.T_target_source
+    return pair.prior_T_target_source if pair.prior_T_target_source is not None else np.eye(4)
+
+
+@stage_task("fuse")
+def fuse_task(pair: PairData, icp: StageResult, ndt: StageResult, spec: RunSpec, pair_name: str = "") -> StageResult:
+    """Fusion MLP weight, geodesic blend, epsilon filter."""
+    from registration.fusion import fuse_transforms
+
+    config, models = pipeline_for(spec)
+    return fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion)
+
+
+def pair_metrics(pair: PairData, result: RegistrationResult) -> dict:
+    """Catalog metrics: fit, residual, time, and the errors against ground truth when it is known."""
+    out = {
+        "fitness": float(result.fitness),
+        "rmse_mm": float(result.rmse_mm) if np.isfinite(result.rmse_mm) else None,
+        "seconds": float(result.seconds),
+        "stage_seconds": {k: float(s.seconds) for k, s in result.stages.items()},
+    }
+    if pair.gt_T_target_source is not None:
+        T, gt = result.T_target_source, pair.gt_T_target_source
+        out["rotation_error_deg"] = metrics.rotation_error_deg(T, gt)
+        out["translation_error_mm"] = metrics.translation_error_mm(T, gt)
+        out["gt_point_rmse_mm"] = metrics.gt_point_rmse_mm(pair.source, T, gt)
+    return out
+
+
+def archive_path(spec: RunSpec, ref: PairRef) -> Path:
+    """results/YYYY-MM-DD/<serial>/<k>-<k1>-<key>.mcap: the key in the name, so a new config never overwrites."""
+    date, serial, views = ref.pair_id.split("/")
+    tag = spec.key(ref).as_tuple()
+    return Path(spec.archive_root) / "results" / date / serial / f"{views}-{tag[0][:8]}{tag[1][:8]}-{tag[2][:8]}.mcap"
+
+
+@stage_task("archive")
+def archive_task(
+    pair: PairData,
+    coarse: StageResult,
+    icp: StageResult,
+    ndt: StageResult,
+    fused: StageResult,
+    spec: RunSpec,
+    pair_name: str = "",
+) -> dict:
+    """Write the pair's MCAP result archive, then mark it done in the catalog; returns the catalog metrics."""
+    from storage.catalog import Catalog
+    from storage.mcap_archive import write_result_archive
+
+    catalog = Catalog(spec.catalog_path, lease_s=spec.lease_s)
+    key = spec.key(pair.ref)
+    row = catalog.get(key)
+    if row is not None and row.status == "done":
+        # A rerun of a task whose first run finished (e.g. its node died after the write): write nothing twice.
+        return row.metrics
+    stages = {"coarse": coarse, "icp": icp, "ndt": ndt, "fused": fused}
+    result = RegistrationResult(
+        T_target_source=fused.T_target_source,
+        fitness=fused.fitness,
+        rmse_mm=fused.rmse_mm,
+        seconds=sum(s.seconds for s in stages.values()),
+        stages=stages,
+        fusion_weights=dict(fused.extra.get("weights", {})),
+        model_versions=dict(spec.model_versions),
+        config_fingerprint=spec.config_fingerprint,
+    )
+    config, _ = pipeline_for(spec)
+    if not fused.converged or fused.fitness < config.min_fitness:
+        # As registration.pipeline.register decides: archived for inspection, but the pair failed.
+        result.error = f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (need >= {config.min_fitness})"
+    stats = pair_metrics(pair, result)
+    path = archive_path(spec, pair.ref)
+    t0 = time.perf_counter()
+    write_result_archive(
+        path,
+        result,
+        pair.source,
+        pair.target,
+        config_json=spec.pipeline_config,
+        metrics=stats,
+        pair={
+            "pair_id": pair.ref.pair_id,
+            "part_serial": pair.ref.part_serial,
+            "family": pair.ref.family,
+            "source_hash": pair.ref.source_hash,
+            "target_hash": pair.ref.target_hash,
+        },
+    )
+    stats["archive_seconds"] = time.perf_counter() - t0
+    stats["T_target_source"] = se3.as_list(result.T_target_source)
+    if result.error:
+        catalog.mark_failed(key, result.error)
+        stats["error"] = result.error
+    else:
+        catalog.mark_done(key, stats, path)
+    return stats
