@@ -262,6 +262,7 @@ class _Out:
 
     def __enter__(self) -> _Out:
         tmp = self._atomic.__enter__()
+        tmp.chmod(0o644)  # mkstemp makes it private; archives are read by other users and workers
         self._file = open(tmp, "wb")
         self._w = McapWriter(self._file, chunk_size=self._chunk_size, compression=self._compression)
         self._w.start(profile=self._profile, library=f"medpnet {code_version()['code_version']}")

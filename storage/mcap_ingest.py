@@ -327,6 +327,8 @@ def ingest(
     station: str | None = None,
     compression: str = "zstd",
     progress: Callable[[int], None] | None = None,
+    world_frame: str | None = None,
+    tcp_frame: str | None = None,
 ) -> IngestReport:
     """Write a sensor log for every part in the inbox (and every recording); skip those already in the archive."""
     report = IngestReport()
@@ -340,7 +342,7 @@ def ingest(
                     continue
                 log = read_inbox_part(item)
             else:
-                log = read_recording(item, units=units, station=station)
+                log = read_recording(item, units=units, station=station, world_frame=world_frame, tcp_frame=tcp_frame)
                 target = sensor_log_path(archive_root, log.scan_date, log.part_serial)
                 if target.exists() and not force:
                     report.skipped.append(item)

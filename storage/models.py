@@ -191,6 +191,7 @@ class ModelRegistry:
         }
         path = self.root / name / "champion.json"
         with atomic_path(path) as tmp:
+            tmp.chmod(0o644)
             with open(tmp, "w") as f:
                 json.dump(record, f, indent=2)
                 f.flush()

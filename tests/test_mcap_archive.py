@@ -211,15 +211,22 @@ def test_killed_writer_leaves_no_half_file(tmp_path):
     path = tmp_path / "killed.mcap"
     proc = mp.get_context("fork").Process(target=_slow_writer, args=(str(path),))
     proc.start()
+
+    def writing() -> bool:  # a temp file with bytes in it: the child is in the middle of a write
+        for p in tmp_path.iterdir():
+            try:
+                if p.name.startswith(".killed.") and p.stat().st_size > 0:
+                    return True
+            except FileNotFoundError:  # renamed away between listing and stat
+                pass
+        return False
+
     deadline = time.time() + 30
-    while time.time() < deadline and not any(p.name.startswith(".killed.") for p in tmp_path.iterdir()):
-        time.sleep(0.005)
-    time.sleep(0.05)
-    os.kill(proc.pid, 9)
+    while time.time() < deadline and not (path.exists() and writing()):
+        time.sleep(0.001)
+    os.kill(proc.pid, 9)  # SIGKILL: no cleanup code runs
     proc.join()
-    # Whatever moment it died at: either no archive, or a complete one. Never a half file under the real name.
-    if path.exists():
-        assert read_result_archive(path).result is not None
-    leftovers = [p for p in tmp_path.iterdir() if p.name != "killed.mcap"]
-    for p in leftovers:  # a temp file may stay after SIGKILL; it is hidden and never the archive's name
-        assert p.name.startswith(".killed.")
+    # It died mid-write of the second archive: the real name holds the first one, complete.
+    assert path.exists() and read_result_archive(path).result is not None
+    leftovers = [p.name for p in tmp_path.iterdir() if p.name != "killed.mcap"]
+    assert leftovers and all(n.startswith(".killed.") for n in leftovers)  # only the hidden temp file

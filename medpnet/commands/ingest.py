@@ -19,6 +19,8 @@ def ingest(
     force: bool = typer.Option(False, "--force", help="Rewrite logs that already exist."),
     units: str = typer.Option("auto", "--units", help="Units of MCAP recordings: m, mm, or auto (metadata, else m)."),
     station: str = typer.Option(None, "--station", help="Station name for recordings that do not carry one."),
+    tcp_frame: str = typer.Option(None, "--tcp-frame", help="TCP frame in recordings [the sensor frame's parent]."),
+    world_frame: str = typer.Option(None, "--world-frame", help="World frame in recordings [the root of the tree]."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
@@ -38,7 +40,15 @@ def ingest(
         raise typer.Exit(2) from None
     with bar("ingest", total, quiet) as advance:
         report = run_ingest(
-            inbox, out, force=force, units=units, station=station, compression=storage.compression, progress=advance
+            inbox,
+            out,
+            force=force,
+            units=units,
+            station=station,
+            compression=storage.compression,
+            progress=advance,
+            world_frame=world_frame,
+            tcp_frame=tcp_frame,
         )
     if as_json:
         doc = {
