@@ -188,16 +188,18 @@ def read_recording(
     units: str = "auto",
     world_frame: str | None = None,
     tcp_frame: str | None = None,
+    recover: bool = False,
 ) -> SensorLog:
     """A cell's MCAP recording (ROS 2 PointCloud2 + TF, or foxglove.PointCloud + FrameTransform) as a SensorLog.
 
     `units` is "m", "mm" or "auto" (the recording's metadata `units`, else metres). The TCP frame is
     `tcp_frame` or the sensor frame's parent; the world is `world_frame` or the root of the tree.
+    A damaged recording raises ArchiveError; `recover=True` keeps the views that read before the damage.
     """
     from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
     path = Path(path)
-    c = _scan(path, recover=False)
+    c = _scan(path, recover=recover)
     meta = {k: v for record in c.metadata.values() for k, v in record.items()}
     if units == "auto":
         units = meta.get("units", "m")
@@ -276,6 +278,8 @@ def read_recording(
     extra = {"source": "recording", "recording": str(path), "units_in": units}
     if notes:
         extra["notes"] = "; ".join(sorted(set(notes)))
+    if c.damage:
+        extra["damage"] = c.damage
     return SensorLog(
         part_serial=str(serial),
         station=str(station or meta.get("station", "")),
@@ -284,6 +288,7 @@ def read_recording(
         family=meta.get("family") or None,
         scan_date=meta.get("scan_date") or scan_date,
         view_hashes=hashes,
+        damage=c.damage,
     )
 
 
@@ -303,6 +308,7 @@ class IngestReport:
     written: list[Path] = field(default_factory=list)
     skipped: list[Path] = field(default_factory=list)
     failed: list[tuple[Path, str]] = field(default_factory=list)
+    recovered: list[tuple[Path, str]] = field(default_factory=list)  # (recording, its damage): partly written
     views: int = 0
     points: int = 0
 
@@ -329,8 +335,13 @@ def ingest(
     progress: Callable[[int], None] | None = None,
     world_frame: str | None = None,
     tcp_frame: str | None = None,
+    recover: bool = False,
 ) -> IngestReport:
-    """Write a sensor log for every part in the inbox (and every recording); skip those already in the archive."""
+    """Write a sensor log for every part in the inbox (and every recording); skip those already in the archive.
+
+    A damaged recording fails (reported in `failed`) unless `recover`, which writes the views that read
+    and lists the recording in `recovered` as well.
+    """
     report = IngestReport()
     for item in find_inputs(inbox):
         try:
@@ -342,13 +353,17 @@ def ingest(
                     continue
                 log = read_inbox_part(item)
             else:
-                log = read_recording(item, units=units, station=station, world_frame=world_frame, tcp_frame=tcp_frame)
+                log = read_recording(
+                    item, units=units, station=station, world_frame=world_frame, tcp_frame=tcp_frame, recover=recover
+                )
                 target = sensor_log_path(archive_root, log.scan_date, log.part_serial)
                 if target.exists() and not force:
                     report.skipped.append(item)
                     continue
             write_sensor_log(target, log, compression=compression)
             report.written.append(target)
+            if log.damage:
+                report.recovered.append((item, log.damage))
             report.views += len(log.views)
             report.points += sum(len(v.points) for v in log.views)
         except (InputError, ArchiveError, ValueError) as e:

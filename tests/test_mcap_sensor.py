@@ -240,15 +240,11 @@ def _ros_tf(ns, parent, child, T_mm):
     }
 
 
-def test_ingest_ros2_recording(tmp_path):
-    """A ROS 2 cell's bag: PointCloud2 (metres, x/y/z float32 + intensity, a NaN return) and TF."""
+def _write_ros2_recording(path, views, chunk_size=1 << 20):
     from mcap_ros2.writer import Writer as Ros2Writer
 
-    views = _views(3)
-    path = tmp_path / "inbox" / "cell7-run.mcap"
-    path.parent.mkdir(parents=True)
     with open(path, "wb") as f:
-        w = Ros2Writer(f)
+        w = Ros2Writer(f, chunk_size=chunk_size)
         w.add_metadata("scan", {"part_serial": "SN-ROS", "station": "cell-7"})
         cloud_schema = w.register_msgdef("sensor_msgs/msg/PointCloud2", POINTCLOUD2)
         tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE)
@@ -279,6 +275,15 @@ def test_ingest_ros2_recording(tmp_path):
             }
             w.write_message("/scanner/cloud", cloud_schema, msg, v.stamp_ns)
         w.finish()
+    return path
+
+
+def test_ingest_ros2_recording(tmp_path):
+    """A ROS 2 cell's bag: PointCloud2 (metres, x/y/z float32 + intensity, a NaN return) and TF."""
+    views = _views(3)
+    path = tmp_path / "inbox" / "cell7-run.mcap"
+    path.parent.mkdir(parents=True)
+    _write_ros2_recording(path, views)
 
     log = read_recording(path)
     assert (log.part_serial, log.station, len(log.views)) == ("SN-ROS", "cell-7", 3)
@@ -342,3 +347,33 @@ def test_ingest_command(tmp_path):
     assert doc["written"] == [str(tmp_path / "archive" / "sensor" / "2026-12-13" / "SN1.mcap")]
     assert len(doc["failed"]) == 1 and "view-0.pose.json" in doc["failed"][0]["error"]
     assert len(read_sensor_log(doc["written"][0]).views) == 2
+
+
+def test_damaged_recording_is_skipped_or_recovered(tmp_path):
+    views = _views(4)
+    path = tmp_path / "inbox" / "cut.mcap"
+    path.parent.mkdir(parents=True)
+    _write_ros2_recording(path, views, chunk_size=1000)  # small chunks: whole views survive a cut
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.6)])
+    report = ingest(tmp_path / "inbox", tmp_path / "archive")
+    assert report.written == [] and "cut.mcap" in report.failed[0][1] and "recover=True" in report.failed[0][1]
+    report = ingest(tmp_path / "inbox", tmp_path / "archive", recover=True)
+    assert len(report.written) == 1 and report.recovered[0][0] == path
+    log = read_sensor_log(report.written[0])
+    assert 1 <= len(log.views) < 4 and "truncated" in log.metadata["damage"]
+    for v, w in zip(views, log.views, strict=False):
+        assert np.allclose(w.points, v.points, atol=1e-4) and np.allclose(w.T_world_tcp, v.T_world_tcp, atol=1e-9)
+
+
+def test_own_sensor_log_reads_as_a_recording(tmp_path):
+    """A medpnet sensor log is itself a Foxglove recording (mm, per-view frames): ingest takes it back unchanged."""
+    views = _views(2)
+    path = write_sensor_log(tmp_path / "s.mcap", SensorLog("SN-SELF", "cell-9", views))
+    log = read_recording(path)
+    assert (log.part_serial, log.station) == ("SN-SELF", "cell-9")
+    for v, w in zip(views, log.views, strict=True):
+        assert np.array_equal(w.points, v.points.astype(np.float32).astype(np.float64))  # units mm: no scaling
+        assert np.allclose(w.T_world_tcp, v.T_world_tcp, atol=1e-9) and np.allclose(
+            w.T_tcp_sensor, T_TCP_SENSOR, atol=1e-9
+        )

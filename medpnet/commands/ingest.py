@@ -21,6 +21,7 @@ def ingest(
     station: str = typer.Option(None, "--station", help="Station name for recordings that do not carry one."),
     tcp_frame: str = typer.Option(None, "--tcp-frame", help="TCP frame in recordings [the sensor frame's parent]."),
     world_frame: str = typer.Option(None, "--world-frame", help="World frame in recordings [the root of the tree]."),
+    recover: bool = typer.Option(False, "--recover", help="Keep the views of a damaged recording that still read."),
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ):
@@ -49,12 +50,14 @@ def ingest(
             progress=advance,
             world_frame=world_frame,
             tcp_frame=tcp_frame,
+            recover=recover,
         )
     if as_json:
         doc = {
             "written": [str(p) for p in report.written],
             "skipped": [str(p) for p in report.skipped],
             "failed": [{"input": str(p), "error": e} for p, e in report.failed],
+            "recovered": [{"input": str(p), "damage": e} for p, e in report.recovered],
             "views": report.views,
             "points": report.points,
         }
@@ -66,6 +69,8 @@ def ingest(
         )
         for _, e in report.failed:
             typer.echo(f"  failed: {e}", err=True)
+        for p, e in report.recovered:
+            typer.echo(f"  recovered part of {p}: {e}", err=True)
     if report.failed:
         raise typer.Exit(1)
 
