@@ -51,6 +51,11 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
 
 
+def _jsonable(o):
+    # numpy scalars and arrays from training metrics
+    return o.tolist() if hasattr(o, "tolist") else str(o)
+
+
 def _check_name(name: str) -> str:
     if not _NAME.match(name or ""):
         raise ValueError(f"model name {name!r} must be letters, digits, '.', '_' or '-'")
@@ -145,13 +150,16 @@ class ModelRegistry:
         model_dir = self.root / _check_name(name)
         model_dir.mkdir(parents=True, exist_ok=True)
         record = self._champion_record(name)
+        given = dict(metadata or {})
+        if "version" in given:  # the model's own version string (e.g. its weights hash): keep it beside ours
+            given["model_version"] = given.pop("version")
         meta = {
             "name": name,
             "created": _now(),
             "parent": record["version"] if record else None,
             "metrics": {},
             "training_data": {},
-            **(metadata or {}),
+            **given,
             "weights_file": weights_path.name,
             "weights_sha256": content_hash(weights_path),
             "source_path": str(weights_path.resolve()),
@@ -168,7 +176,7 @@ class ModelRegistry:
                 n = int(versions[-1][1:]) + 1 if versions else 1
                 version = f"v{n}"
                 meta["version"] = version
-                (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True))
+                (tmp / "metadata.json").write_text(json.dumps(meta, indent=2, sort_keys=True, default=_jsonable))
                 try:
                     os.rename(tmp, model_dir / version)  # atomic; fails if another writer took this number
                     return version

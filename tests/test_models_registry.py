@@ -2,6 +2,7 @@ import json
 import multiprocessing as mp
 import threading
 
+import numpy as np
 import pytest
 
 from storage import models as models_mod
@@ -45,8 +46,11 @@ def test_register_promote_and_fallback(tmp_path, shipped):
 
     reg.promote("fusion", "v1", reason="first")
     assert reg.champion("fusion") == ("v1", tmp_path / "models" / "fusion" / "v1" / "fusion-a.pt")
-    v2 = reg.register("fusion", _weights(tmp_path, "fusion-b.pt", b"weights two"), {"metrics": {"rmse_mm": 0.029}})
+    meta2 = {"metrics": {"rmse_mm": np.float32(0.029)}, "version": "fusion-mlp-2026-12-13-abcd"}
+    v2 = reg.register("fusion", _weights(tmp_path, "fusion-b.pt", b"weights two"), meta2)
     assert v2 == "v2" and reg.get("fusion", "v2").metadata["parent"] == "v1"
+    assert reg.get("fusion", "v2").metadata["model_version"] == "fusion-mlp-2026-12-13-abcd"
+    assert reg.get("fusion", "v2").metadata["metrics"]["rmse_mm"] == pytest.approx(0.029)
     assert reg.latest("fusion").version == "v2"
     reg.promote("fusion", "v2")
     assert reg.champion("fusion")[0] == "v2" and reg.get("fusion", "v2").champion
