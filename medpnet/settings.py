@@ -14,6 +14,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from flows.config import FlowsConfig
+from registration.synthetic.config import SynthConfig
 from storage.config import StorageConfig
 
 
@@ -26,6 +27,7 @@ class MedpnetSettings(BaseSettings):
     seed: int = Field(0, description="seed for everything random that a command does not seed itself")
     storage: StorageConfig = Field(default_factory=StorageConfig, description="MCAP archive, catalog, model registry")
     flows: FlowsConfig = Field(default_factory=FlowsConfig, description="Prefect + Ray: nightly, backfill, retraining")
+    synth: SynthConfig = Field(default_factory=SynthConfig, description="medpnet synth: parts, scanner, robot")
 
     @classmethod
     def settings_customise_sources(

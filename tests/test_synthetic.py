@@ -1,5 +1,8 @@
 """Synthetic parts, scanner and pairs: watertight meshes, exact ground truth, measured overlap, determinism."""
 
+import json
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -119,3 +122,49 @@ def test_noise_and_outliers_are_where_they_say():
     c = pair.clean_target[~pair.target_outlier]
     cross = np.linalg.norm(np.cross(v, c), axis=1) / np.linalg.norm(c, axis=1)
     assert cross.max() < 1e-6
+
+
+def test_cli_writes_a_dataset_that_reads_back(tmp_path):
+    from typer.testing import CliRunner
+
+    from medpnet.cli import app
+    from storage import clouds, datasets
+    from storage.mcap_ingest import read_inbox_part
+
+    out = tmp_path / "ds"
+    args = ["synth", "--out", str(out), "--parts", "3", "--views", "3", "--seed", "5", "--points", "3000"]
+    result = CliRunner().invoke(app, [*args, "--noise", "0.05", "--inbox", "--date", "2026-12-01", "--quiet"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.output)
+    assert summary["parts"] == 3 and summary["clouds"] == 9 and summary["pairs"] == 6
+    manifest = datasets.read_manifest(out)
+    assert [e["family"] for e in manifest["parts"]] == ["gearbox_housing", "pump_body", "bracket"]
+    pairs = datasets.read_pairs(out / "pairs.json")
+    assert len(pairs) == 6 and all(p["overlap"] >= 0.85 for p in pairs)
+    by_file = {v["file"]: v["T_world_sensor"] for e in manifest["parts"] for v in e["views"]}
+    for p in pairs:
+        # The pair's truth is the two views' true sensor poses composed, and the files are the sensor-frame scans.
+        T = se3.invert(by_file[p["target"]]) @ by_file[p["source"]]
+        assert np.allclose(T, p["T_target_source"], atol=1e-9)
+        src, tgt = clouds.read_points(p["source"]), clouds.read_points(p["target"])
+        assert overlap_fraction(se3.apply(T, src), tgt) > 0.8
+    mesh = clouds.read_mesh(manifest["parts"][0]["mesh"])
+    assert _euler_genus(mesh.vertices, mesh.triangles) == manifest["parts"][0]["params"]["expected_genus"]
+    # The inbox reads back through the ingest reader; robot poses agree with the truth within the robot's noise.
+    part_dir = out / "inbox" / "2026-12-01" / manifest["parts"][1]["part_id"]
+    log = read_inbox_part(part_dir)
+    assert log.scan_date == "2026-12-01" and log.family == "pump_body" and len(log.views) == 3
+    for k, view in enumerate(log.views):
+        T_reported = view.T_world_tcp @ view.T_tcp_sensor
+        T_true = log.truth_T_world_sensor[k]
+        assert metrics.rotation_error_deg(T_reported, T_true) < 0.2
+        assert metrics.translation_error_mm(T_reported, T_true) < 2.0
+        assert np.array_equal(view.points, clouds.read_points(manifest["parts"][1]["views"][k]["file"]))
+    # Same command, same seed: the same bytes.
+    again = tmp_path / "again"
+    result = CliRunner().invoke(app, ["synth", "--out", str(again), *args[3:], "--noise", "0.05", "--quiet"])
+    assert result.exit_code == 0, result.output
+    for e in manifest["parts"]:
+        for v in e["views"]:
+            rel = Path(v["file"]).relative_to(out)
+            assert (again / rel).read_bytes() == Path(v["file"]).read_bytes()

@@ -13,37 +13,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
-from pydantic import Field
 
 from registration import se3
-from registration.config import Config
+from registration.synthetic.config import ScannerConfig
 from registration.synthetic.overlap import overlap_fraction
 from registration.synthetic.parts import PartMesh
 
 # Rays are cast in chunks so a 1e7-point view does not hold every ray and hit record in memory at once.
 _CHUNK_RAYS = 2_000_000
-
-
-class ScannerConfig(Config):
-    """How the simulated scanner samples a part and which sensor effects it adds."""
-
-    n_points: int = Field(30_000, ge=100, le=20_000_000, description="points per view (the ray grid follows)")
-    standoff_factor: float = Field(2.5, gt=1.05, description="sensor distance / part bounding radius")
-    look_jitter: float = Field(0.15, ge=0, le=1, description="aim-point offset, fraction of the part radius")
-    elevation_deg: tuple[float, float] = Field((10.0, 75.0), description="sensor elevation above the part")
-    view_step_deg: tuple[float, float] = Field((15.0, 35.0), description="angle between consecutive views")
-    noise_mm: float = Field(0.0, ge=0, description="range noise sigma along each beam (mm)")
-    grazing_start_deg: float = Field(72.0, ge=0, le=90, description="incidence where drop-outs start")
-    grazing_end_deg: float = Field(88.0, ge=0, le=90, description="incidence where every return is lost")
-    shiny_patches: int = Field(0, ge=0, description="shiny areas on the part that lose returns")
-    shiny_radius: float = Field(0.12, gt=0, description="shiny patch radius, fraction of the part radius")
-    shiny_dropout: float = Field(0.85, ge=0, le=1, description="probability a return on a shiny patch is lost")
-    outlier_fraction: float = Field(0.0, ge=0, le=1, description="stray returns at wrong ranges, per surface point")
-    clumps: int = Field(0, ge=0, description="small point clumps off the surface (oil drops, chips)")
-    clump_points: int = Field(40, ge=1, description="points in each clump")
-    clump_size_mm: float = Field(1.5, gt=0, description="clump sigma (mm); clumps sit 1-3 sigma off the surface")
-    erasure_regions: int = Field(0, ge=0, description="random round holes in the view (fixtures, occlusion)")
-    erasure_radius: float = Field(0.1, gt=0, description="erased region radius, fraction of the part radius")
 
 
 @dataclass

@@ -1,0 +1,180 @@
+"""Synthetic datasets on disk: DIR/manifest.json, DIR/pairs.json, the views and meshes, the production inbox.
+
+Layout (paths in the JSON files are relative to DIR):
+  DIR/parts/<part_id>/mesh.ply            the part (watertight, mm, part frame)
+  DIR/parts/<part_id>/view-<k>.ply        scan k, points in the SENSOR frame (mm, float64)
+  DIR/manifest.json                       {"format", "config", "split": {"train": [...], "test": [...]}, "parts": [
+                                            {"part_id", "family", "split", "mesh", "params", "T_world_part",
+                                             "T_tcp_sensor", "views": [{"file", "T_world_sensor", "n_points"}]}]}
+  DIR/pairs.json                          [{"id", "source", "target", "T_target_source", "overlap", "part_id",
+                                            "family", "split"}]   (what `medpnet register --pairs` reads)
+  DIR/inbox/YYYY-MM-DD/<serial>/view-<k>.ply, view-<k>.pose.json, truth.json   (with --inbox)
+Transforms are 4x4 row-major nested lists. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from datetime import UTC, date, datetime
+from pathlib import Path
+
+import numpy as np
+
+from registration import se3
+from registration.synthetic.dataset import SynthPart
+from storage.clouds import InputError, atomic_path, write_mesh, write_points
+
+MANIFEST = "manifest.json"
+PAIRS = "pairs.json"
+FORMAT = "medpnet-synth/1"
+
+
+def _write_json(path: Path, data) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=1))
+    return path
+
+
+def _read_json(path: Path):
+    if not path.is_file():
+        raise InputError(path, "no such file")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise InputError(path, f"not valid JSON ({e})") from None
+
+
+def _json_params(params: dict) -> dict:
+    out = {}
+    for k, v in params.items():
+        if isinstance(v, np.generic):
+            v = v.item()
+        out[k] = v
+    return out
+
+
+def write_part(root: str | os.PathLike, sp: SynthPart) -> tuple[dict, list[dict]]:
+    """Write one part's mesh and views under root/parts/<part_id>/; return its manifest entry and pair rows."""
+    root = Path(root)
+    rel = Path("parts") / sp.part_id
+    write_mesh(root / rel / "mesh.ply", sp.part.vertices, sp.part.triangles)
+    views = []
+    for k, v in enumerate(sp.views):
+        f = rel / f"view-{k}.ply"
+        write_points(root / f, v.view.points)
+        views.append(
+            {"file": f.as_posix(), "T_world_sensor": se3.as_list(v.view.T_world_sensor), "n_points": len(v.view.points)}
+        )
+    entry = {
+        "part_id": sp.part_id,
+        "family": sp.part.family,
+        "split": sp.split,
+        "mesh": (rel / "mesh.ply").as_posix(),
+        "params": _json_params(sp.part.params),
+        "T_world_part": se3.as_list(sp.T_world_part),
+        "T_tcp_sensor": se3.as_list(sp.T_tcp_sensor),
+        "views": views,
+    }
+    pairs = [
+        {
+            "id": f"{sp.part_id}/{p.target}-{p.source}",
+            "source": views[p.source]["file"],
+            "target": views[p.target]["file"],
+            "T_target_source": se3.as_list(p.T_target_source),
+            "overlap": float(p.overlap),
+            "part_id": sp.part_id,
+            "family": sp.part.family,
+            "split": sp.split,
+        }
+        for p in sp.pairs
+    ]
+    return entry, pairs
+
+
+def write_index(root: str | os.PathLike, config_json: dict, entries: list[dict], pairs: list[dict]) -> None:
+    """Write manifest.json and pairs.json (after the parts, so a crash never leaves an index to missing files)."""
+    root = Path(root)
+    split = {s: [e["part_id"] for e in entries if e["split"] == s] for s in ("train", "test")}
+    manifest = {"format": FORMAT, "config": config_json, "split": split, "parts": entries}
+    _write_json(root / MANIFEST, manifest)
+    _write_json(root / PAIRS, pairs)
+
+
+def read_manifest(root: str | os.PathLike) -> dict:
+    """manifest.json with its transforms as 4x4 arrays and file paths made absolute."""
+    root = Path(root)
+    m = _read_json(root / MANIFEST)
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise InputError(root / MANIFEST, f"not a {FORMAT} manifest")
+    for e in m["parts"]:
+        e["mesh"] = str(root / e["mesh"])
+        for k in ("T_world_part", "T_tcp_sensor"):
+            e[k] = se3.from_list(e[k])
+        for v in e["views"]:
+            v["file"] = str(root / v["file"])
+            v["T_world_sensor"] = se3.from_list(v["T_world_sensor"])
+    return m
+
+
+def read_pairs(path: str | os.PathLike) -> list[dict]:
+    """A pairs file (or a dataset folder holding pairs.json): paths made absolute, T_target_source as arrays."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / PAIRS
+    rows = _read_json(path)
+    if not isinstance(rows, list):
+        raise InputError(path, "expected a JSON list of pairs")
+    out = []
+    for i, r in enumerate(rows):
+        if not isinstance(r, dict) or not {"id", "source", "target"} <= set(r):
+            raise InputError(path, f"pair {i} needs 'id', 'source' and 'target'")
+        r = dict(r)
+        for k in ("source", "target"):
+            p = Path(r[k])
+            r[k] = str(p if p.is_absolute() else path.parent / p)
+        if "T_target_source" in r:
+            r["T_target_source"] = se3.from_list(r["T_target_source"])
+        out.append(r)
+    return out
+
+
+def stamp_base_ns(day: date) -> int:
+    """06:00 UTC on the scan date: the first scan of the shift."""
+    return int(datetime(day.year, day.month, day.day, 6, tzinfo=UTC).timestamp() * 1e9)
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(dst) as tmp:
+        tmp.unlink()
+        try:
+            os.link(src, tmp)  # same bytes as the dataset's view: no second copy on disk
+        except OSError:
+            shutil.copyfile(src, tmp)
+
+
+def write_inbox_part(inbox: str | os.PathLike, day: date | str, sp: SynthPart, station: str, views_root=None) -> Path:
+    """inbox/YYYY-MM-DD/<serial>/: view-<k>.ply (sensor frame), view-<k>.pose.json (robot pose), truth.json."""
+    day = date.fromisoformat(day) if isinstance(day, str) else day
+    d = Path(inbox) / day.isoformat() / sp.part_id
+    for k, v in enumerate(sp.views):
+        ply = d / f"view-{k}.ply"
+        existing = Path(views_root) / "parts" / sp.part_id / f"view-{k}.ply" if views_root else None
+        if existing is not None and existing.is_file():
+            _link_or_copy(existing, ply)
+        else:
+            write_points(ply, v.view.points)
+        pose = {
+            "part_serial": sp.part_id,
+            "station": station,
+            "family": sp.part.family,
+            "view": k,
+            "stamp_ns": int(v.stamp_ns),
+            "T_world_tcp": se3.as_list(v.T_world_tcp),
+            "T_tcp_sensor": se3.as_list(sp.T_tcp_sensor),
+        }
+        _write_json(d / f"view-{k}.pose.json", pose)
+    _write_json(d / "truth.json", {"T_world_sensor": [se3.as_list(v.view.T_world_sensor) for v in sp.views]})
+    return d
