@@ -30,7 +30,7 @@ class PreviewConfig(Config):
     width_px: int = Field(480, ge=64, le=4096, description="width of each of the three panels")
     height_px: int = Field(360, ge=64, le=4096, description="height of each panel")
     point_size_px: float = Field(2.0, gt=0, description="rendered point size")
-    max_points: int = Field(100_000, ge=100, description="each cloud is subsampled to at most this many points")
+    max_points: int = Field(60_000, ge=100, description="each cloud is subsampled to at most this many points")
     residual_max_mm: float | None = Field(
         None, gt=0, description="top of the colour scale; None = the 95th percentile of the overlap's residuals"
     )
@@ -38,8 +38,8 @@ class PreviewConfig(Config):
         None, gt=0, description="residuals above this are drawn grey as outside the overlap; None = 5 x the median"
     )
     colormap: str = Field("viridis", description="matplotlib colour map for the residuals")
-    view_direction: tuple[float, float, float] = Field(
-        (1.0, -1.3, 0.9), description="camera sits along this direction from the scene centre (z up)"
+    view_direction: tuple[float, float, float] | None = Field(
+        None, description="camera sits along this direction from the scene; None = face-on to the target, tilted"
     )
     seed: int = Field(0, description="seed for the subsampling, so previews are reproducible")
 
@@ -79,7 +79,28 @@ def _check_cloud(name: str, points) -> np.ndarray:
     return points
 
 
-def _render(clouds: list[tuple[np.ndarray, np.ndarray]], config: PreviewConfig) -> np.ndarray:
+def _view(target: np.ndarray, config: PreviewConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(direction toward the camera, up) shared by all panels so they compare."""
+    if config.view_direction is not None:
+        direction = np.asarray(config.view_direction, dtype=np.float64)
+    else:
+        # A scan is mostly a surface seen from one side: look along its least-spread axis (face-on), tilted
+        # a little along the other two so depth still shows.
+        centred = target - target.mean(axis=0)
+        _, vecs = np.linalg.eigh(centred.T @ centred)
+        e0, e1, e2 = vecs[:, 0], vecs[:, 1], vecs[:, 2]
+        e0 = e0 if e0[2] >= 0 else -e0  # from above when it is ambiguous
+        direction = e0 + 0.35 * e1 + 0.25 * e2
+    direction = direction / np.linalg.norm(direction)
+    up = np.array([0.0, 0.0, 1.0])
+    if abs(direction @ up) > 0.95:
+        up = np.array([0.0, 1.0, 0.0])
+    return direction, up
+
+
+def _render(
+    clouds: list[tuple[np.ndarray, np.ndarray]], direction: np.ndarray, up: np.ndarray, config: PreviewConfig
+) -> np.ndarray:
     """Render (points, per-point RGB) clouds with a camera that frames all of them; (H, W, 3) uint8."""
     import open3d as o3d
     from open3d.visualization import rendering
@@ -94,19 +115,23 @@ def _render(clouds: list[tuple[np.ndarray, np.ndarray]], config: PreviewConfig) 
         pcd.colors = o3d.utility.Vector3dVector(np.clip(colors, 0.0, 1.0))
         r.scene.add_geometry(f"cloud{i}", pcd, material)
     everything = np.vstack([p for p, _ in clouds])
-    lo, hi = everything.min(axis=0), everything.max(axis=0)
-    center = (lo + hi) / 2.0
-    radius = max(float(np.linalg.norm(hi - lo)) / 2.0, 1e-3)
+    # Camera basis, then the closest distance at which every point is inside both fields of view.
+    right = np.cross(-direction, up)
+    right /= np.linalg.norm(right)
+    true_up = np.cross(right, -direction)
+    rel = everything - everything.mean(axis=0)
+    u, v = rel @ right, rel @ true_up
+    center = everything.mean(axis=0) + right * (u.max() + u.min()) / 2 + true_up * (v.max() + v.min()) / 2
+    rel = everything - center
+    u, v, w = rel @ right, rel @ true_up, rel @ direction
     fov_deg = 35.0
-    direction = np.asarray(config.view_direction, dtype=np.float64)
-    direction /= np.linalg.norm(direction)
-    # Distance at which the bounding sphere fits the smaller of the two fields of view, plus a margin.
-    aspect = config.width_px / config.height_px
-    half = np.radians(fov_deg) / 2.0
-    half_min = min(half, np.arctan(np.tan(half) * aspect))
-    distance = 1.08 * radius / np.sin(half_min)
+    tan_y = np.tan(np.radians(fov_deg) / 2.0)
+    tan_x = tan_y * config.width_px / config.height_px
+    margin = 1.08
+    distance = float(np.max(w + margin * np.maximum(np.abs(u) / tan_x, np.abs(v) / tan_y)))
+    distance = max(distance, float(np.max(w)) + 1e-3, 1e-3)
     eye = center + direction * distance
-    r.setup_camera(fov_deg, center.astype(np.float32), eye.astype(np.float32), np.array([0, 0, 1], np.float32))
+    r.setup_camera(fov_deg, center.astype(np.float32), eye.astype(np.float32), true_up.astype(np.float32))
     return np.asarray(r.render_to_image()).copy()
 
 
@@ -163,10 +188,11 @@ def render_preview(
     def solid(points, rgb):
         return points, np.tile(np.asarray(rgb, dtype=np.float64), (len(points), 1))
 
+    direction, up = _view(tgt, config)
     with _LOCK:
-        before = _render([solid(tgt, TARGET_RGB), solid(src, SOURCE_RGB)], config)
-        after = _render([solid(tgt, TARGET_RGB), solid(aligned, SOURCE_RGB)], config)
-        coloured = _render([(aligned, res_rgb)], config)
+        before = _render([solid(tgt, TARGET_RGB), solid(src, SOURCE_RGB)], direction, up, config)
+        after = _render([solid(tgt, TARGET_RGB), solid(aligned, SOURCE_RGB)], direction, up, config)
+        coloured = _render([(aligned, res_rgb)], direction, up, config)
 
     dpi = 100
     w_in, h_in = 3 * config.width_px / dpi, config.height_px / dpi + 0.9
@@ -184,11 +210,11 @@ def render_preview(
         plt.Line2D([], [], ls="", marker="o", color=TARGET_RGB, label=f"target ({len(target):,} pts)"),
         plt.Line2D([], [], ls="", marker="o", color=SOURCE_RGB, label=f"source ({len(source):,} pts)"),
     ]
-    axes[0].legend(handles=handles, loc="lower left", fontsize=8, frameon=False)
+    axes[0].legend(handles=handles, loc="upper left", bbox_to_anchor=(0, 0), ncols=2, fontsize=8, frameon=False)
     outside_handle = plt.Line2D(
         [], [], ls="", marker="o", color=OUTSIDE_RGB, label=f"outside overlap (> {outside_mm:.3g} mm)"
     )
-    axes[2].legend(handles=[outside_handle], loc="lower left", fontsize=8, frameon=False)
+    axes[2].legend(handles=[outside_handle], loc="upper left", bbox_to_anchor=(0, 0), fontsize=8, frameon=False)
     bar = fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[2], extend="max", shrink=0.85)
     bar.set_label("residual (mm)")
     rms = float(np.sqrt(np.mean(res[inside] ** 2)))
