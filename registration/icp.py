@@ -1,0 +1,203 @@
+"""Multi-scale ICP (paper section 3.4, the ICP channel of MDR): coarse-to-fine over a voxel pyramid.
+
+Each level voxel-downsamples both clouds, estimates target normals once, and runs Open3D's legacy
+point-to-plane (or generalized) ICP seeded with the previous level's transform. The correspondence
+distance and the robust kernel shrink with the level; the finest level uses a random subset of the
+raw source (no voxel averaging, so no sampling bias) against a target voxelized at about the point
+spacing. Open3D's result carries no iteration count, so each level runs in short chunks and stops when
+one chunk moves the transform less than the level's tolerance: that is the per-level convergence test.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from pydantic import Field
+
+from registration import se3
+from registration.config import Config
+from registration.preprocess import Prepared, prepare, pyramid_voxels, random_subset, to_cloud
+from registration.results import StageResult
+
+reg = o3d.pipelines.registration
+
+
+class ICPConfig(Config):
+    """Multi-scale ICP; the defaults register 200k-point scans of 100-500 mm parts to about 0.005 mm."""
+
+    method: Literal["point_to_plane", "gicp"] = "point_to_plane"
+    coarse_point_to_point: int = Field(1, ge=0, description="the coarsest levels run point-to-point (wider basin)")
+    voxels_mm: list[float] | None = Field(None, description="explicit pyramid, coarse to fine; None = automatic")
+    coarse_fraction: float = Field(0.04, gt=0, description="coarsest voxel / target bounding-box diagonal")
+    fine_spacings: float = Field(5.0, gt=0, description="finest pyramid voxel in units of the target point spacing")
+    final_level: bool = Field(True, description="finish on random subsets of the raw clouds (no voxel bias)")
+    final_source_points: int = Field(30_000, ge=0, description="raw source points at the final level (0 = all)")
+    final_target_points: int = Field(60_000, ge=0, description="raw target points at the final level (0 = all)")
+    correspondence_factor: float = Field(3.0, gt=0, description="max correspondence distance / voxel")
+    coarse_correspondence_factor: float = Field(6.0, gt=0, description="the same at the coarsest level")
+    kernel: Literal["tukey", "huber", "none"] = "tukey"
+    kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
+    normals_max_nn: int = Field(12, ge=5)
+    max_iterations: int = Field(30, ge=1, description="per level")
+    chunk: int = Field(3, ge=1, description="iterations between convergence tests")
+    tolerance: float = Field(0.01, gt=0, description="a level has converged when a chunk moves points < this x voxel")
+    final_tolerance: float = Field(1e-3, gt=0, description="the same at the finest level")
+    min_fitness: float = Field(0.5, ge=0, le=1, description="below this inlier fraction the result is not trusted")
+    max_rmse_ratio: float = Field(0.4, gt=0, description="residual RMSE / correspondence distance above which not")
+    seed: int = 0
+
+
+def _kernel(name: str, scale: float):
+    if name == "tukey":
+        return reg.TukeyLoss(k=scale)
+    if name == "huber":
+        return reg.HuberLoss(k=scale)
+    return reg.L2Loss()
+
+
+def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noise_mm: float | None):
+    """(source, target, voxel) Open3D clouds for one level; the target has normals.
+
+    The finest level uses random subsets of the raw clouds: a voxel centroid on a curved surface sits
+    off the surface by about voxel^2 / 8R, a random raw point does not, so that level carries no
+    sampling bias. Its "voxel" is the subset's own point spacing.
+    """
+    if final:
+        tgt = random_subset(p.target, config.final_target_points, config.seed)
+        src = random_subset(p.source, config.final_source_points, config.seed + 1)
+        voxel = p.spacing_mm * np.sqrt(len(p.target) / len(tgt))
+        radius = max(2.5 * voxel, 4.0 * (noise_mm or 0.0))
+    else:
+        tgt = p.level("target", voxel)[0]
+        src = p.level("source", voxel)[0]
+        radius = 2.5 * voxel
+    source, target = to_cloud(src), to_cloud(tgt)
+    search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.normals_max_nn)
+    # GICP: Open3D estimates and regularises the covariances itself; raw planar ones would be singular.
+    target.estimate_normals(search)
+    return source, target, voxel
+
+
+def _motion(T_a: np.ndarray, T_b: np.ndarray, extent: float) -> float:
+    """Largest point motion (mm) between two poses over a part of the given extent, first order."""
+    d = se3.invert(T_a) @ T_b
+    return float(np.linalg.norm(d[:3, 3]) + np.linalg.norm(se3.log_so3(d[:3, :3])) * extent / 2.0)
+
+
+def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig | None = None) -> StageResult:
+    """Coarse-to-fine ICP of source onto target, seeded with init_T_target_source; never raises for a bad pair."""
+    config = config or ICPConfig()
+    p = prepare(source, target, init_T_target_source)
+    t0 = time.perf_counter()
+    try:
+        return _run(p, config)
+    except (np.linalg.LinAlgError, FloatingPointError, MemoryError, IndexError, ValueError) as exc:
+        return StageResult("multiscale_icp", p.init_T_target_source, seconds=time.perf_counter() - t0,
+                           message=f"ICP failed: {type(exc).__name__}: {exc}")  # fmt: skip
+
+
+def _run(p: Prepared, config: ICPConfig) -> StageResult:
+    t0 = time.perf_counter()
+    voxels = config.voxels_mm or pyramid_voxels(p.extent_mm, p.spacing_mm, config.coarse_fraction, config.fine_spacings)
+    p.build(voxels)
+    if config.final_level:
+        voxels = [*voxels, 0.0]  # placeholder: the final level's spacing is set by its subset
+    T = p.init_T_target_source.copy()
+    iterations: list[int] = []
+    levels: list[dict] = []
+    prev_rmse = None
+    result = None
+    level_converged = False
+    try:
+        for level, voxel in enumerate(voxels):
+            t_level = time.perf_counter()
+            final = level == len(voxels) - 1
+            src, tgt, voxel = _level_clouds(p, voxel, final and config.final_level, config, prev_rmse)
+            tol = (config.final_tolerance if final else config.tolerance) * voxel
+            factor = config.coarse_correspondence_factor if level == 0 else config.correspondence_factor
+            max_dist = factor * voxel
+            # The kernel follows the residual once it is known: wide while far, tight near the noise floor.
+            scale = max_dist if prev_rmse is None else float(np.clip(config.kernel_sigmas * prev_rmse, voxel, max_dist))
+            kernel = _kernel(config.kernel, scale)
+            if level < config.coarse_point_to_point and not final:
+                # Point-to-plane lets far-off points slide along their planes and can spin a far-off start;
+                # point-to-point converges slower but only downhill, which the coarse level needs.
+                estimation = reg.TransformationEstimationPointToPoint(False)
+                fn = reg.registration_icp
+            elif config.method == "gicp":
+                estimation = reg.TransformationEstimationForGeneralizedICP(kernel)
+                fn = reg.registration_generalized_icp
+            else:
+                estimation = reg.TransformationEstimationPointToPlane(kernel)
+                fn = reg.registration_icp
+            # Relative criteria of zero: every chunk runs its full count, so iterations are exact.
+            criteria = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=config.chunk)
+            n_iter, level_converged = 0, False
+            while n_iter < config.max_iterations:
+                result = fn(src, tgt, max_dist, T, estimation, criteria)
+                n_iter += config.chunk
+                if not np.all(np.isfinite(result.transformation)):
+                    raise FloatingPointError(f"non-finite transform at level {level}")
+                moved = _motion(T, result.transformation, p.extent_mm)
+                T = np.asarray(result.transformation).copy()
+                if result.fitness == 0.0:
+                    break
+                if moved < tol:
+                    level_converged = True
+                    break
+            iterations.append(n_iter)
+            prev_rmse = result.inlier_rmse if result.fitness > 0 else None
+            levels.append(
+                {
+                    "voxel_mm": voxel,
+                    "source_points": len(src.points),
+                    "target_points": len(tgt.points),
+                    "max_correspondence_mm": max_dist,
+                    "kernel_scale_mm": scale,
+                    "fitness": float(result.fitness),
+                    "rmse_mm": float(result.inlier_rmse),
+                    "converged": level_converged,
+                    "seconds": time.perf_counter() - t_level,
+                }
+            )
+            if result.fitness == 0.0:
+                break
+    except RuntimeError as exc:  # Open3D raises on degenerate clouds (e.g. no normals possible)
+        return StageResult(
+            "multiscale_icp", p.init_T_target_source, seconds=time.perf_counter() - t0, iterations=iterations,
+            message=f"ICP failed: {exc}", extra={"levels": levels, "voxels_mm": voxels},
+        )  # fmt: skip
+    fitness = float(result.fitness) if result is not None else 0.0
+    rmse = float(result.inlier_rmse) if result is not None and fitness > 0 else float("inf")
+    final_dist = levels[-1]["max_correspondence_mm"] if levels else 0.0
+    problems = []
+    if fitness < config.min_fitness:
+        problems.append(f"fitness {fitness:.3f} < {config.min_fitness}")
+    if fitness > 0 and rmse > config.max_rmse_ratio * final_dist:
+        problems.append(f"residual {rmse:.3f} mm > {config.max_rmse_ratio} x correspondence distance {final_dist:.3f}")
+    if len(levels) < len(voxels):
+        problems.append(f"lost all correspondences at level {len(levels) - 1}")
+    elif not level_converged:
+        problems.append(f"finest level did not settle within {config.max_iterations} iterations")
+    # An unsettled finest level with a good fit is still a usable answer; a poor fit is not.
+    converged = not problems or problems == [f"finest level did not settle within {config.max_iterations} iterations"]
+    return StageResult(
+        method="multiscale_icp",
+        T_target_source=T,
+        fitness=fitness,
+        rmse_mm=rmse,
+        converged=converged,
+        seconds=time.perf_counter() - t0,
+        iterations=iterations,
+        message="; ".join(problems) if problems else "converged",
+        extra={
+            "levels": levels,
+            "voxels_mm": [lv["voxel_mm"] for lv in levels],
+            "spacing_mm": p.spacing_mm,
+            "stray_removed": list(p.stray_removed),
+            "method": config.method,
+        },
+    )

@@ -1,0 +1,156 @@
+"""Shared preprocessing for the fine channels: input checks, scale estimates, voxel pyramids, Open3D clouds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from registration import se3
+
+
+def as_points(points, name: str) -> np.ndarray:
+    """(N, 3) finite float64 array, or a ValueError that names the input."""
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not an array of numbers ({exc})") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
+    if len(arr) < 10:
+        raise ValueError(f"{name}: needs at least 10 points, got {len(arr)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: contains NaN or infinite coordinates")
+    return np.ascontiguousarray(arr)
+
+
+def as_transform(T, name: str) -> np.ndarray:
+    """4x4 rigid float64 transform, or a ValueError that names the input."""
+    T = np.asarray(T, dtype=np.float64)
+    if not se3.is_rigid(T, atol=1e-5):
+        raise ValueError(f"{name}: not a 4x4 rigid transform")
+    out = T.copy()
+    out[:3, :3] = se3.project_to_so3(T[:3, :3])
+    return out
+
+
+def to_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    """Legacy Open3D cloud over a float64 copy of the points."""
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+
+
+def robust_extent_mm(points: np.ndarray) -> float:
+    """Bounding-box diagonal over the 1st-99th percentiles, so a few stray returns do not inflate it."""
+    sample = points[:: max(1, len(points) // 20000)]
+    lo, hi = np.percentile(sample, [1, 99], axis=0)
+    return float(max(np.linalg.norm(hi - lo), 1e-6))
+
+
+def point_spacing_mm(points: np.ndarray, extent_mm: float | None = None) -> float:
+    """Mean point spacing from the occupied surface area: sqrt(area / N).
+
+    The area comes from the count of occupied voxels of side h = extent/150; a plane crosses about
+    1.5 voxels per h^2 of its area on average over orientations, hence the 1.5. No KD-tree is built.
+    """
+    extent = extent_mm or robust_extent_mm(points)
+    h = extent / 150.0
+    keys = voxel_keys(points, h)
+    area = len(np.unique(keys)) * h * h / 1.5
+    return float(np.sqrt(area / len(points)))
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 key per point for its voxel (21 bits per axis, offset so negative indices fit)."""
+    idx = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    np.clip(idx, 0, (1 << 21) - 1, out=idx)
+    return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
+
+
+def pyramid_voxels(extent_mm: float, spacing_mm: float, coarse_fraction: float, fine_spacings: float) -> list[float]:
+    """Voxel sizes coarse to fine, halving from extent*coarse_fraction down to about spacing*fine_spacings."""
+    coarse = extent_mm * coarse_fraction
+    fine = max(spacing_mm * fine_spacings, 1e-6)
+    voxels = [coarse]
+    while voxels[-1] / 2.0 >= fine * 0.99:
+        voxels.append(voxels[-1] / 2.0)
+    if voxels[-1] > fine * 1.5:
+        voxels.append(fine)
+    return voxels
+
+
+def random_subset(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """At most n rows, chosen at random without replacement (deterministic for a seed); n <= 0 keeps all."""
+    if n <= 0 or len(points) <= n:
+        return points
+    rng = np.random.default_rng(seed)
+    return points[np.sort(rng.choice(len(points), n, replace=False))]
+
+
+@dataclass
+class Prepared:
+    """A checked pair with its scale and a cache of voxel levels: what both channels need, computed once."""
+
+    source: np.ndarray  # stray returns removed
+    target: np.ndarray  # stray returns removed
+    init_T_target_source: np.ndarray
+    extent_mm: float  # target bounding-box diagonal (robust)
+    spacing_mm: float  # target mean point spacing
+    stray_removed: tuple[int, int] = (0, 0)  # (source, target) points dropped as stray returns
+    _levels: dict = field(default_factory=dict, repr=False)
+
+    def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+        """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""
+        key = (which, round(voxel, 9))
+        if key not in self._levels:
+            finer = [v for (w, v) in list(self._levels) if w == which and v <= voxel / 1.9]
+            if finer:
+                base, weights = self._levels[(which, max(finer))]
+            else:
+                base, weights = (self.source if which == "source" else self.target), None
+            self._levels[key] = voxel_downsample(base, voxel, weights)
+        return self._levels[key]
+
+    def build(self, voxels: list[float]) -> None:
+        """Fill the cache fine to coarse so every level but the finest comes from a small cloud."""
+        for v in sorted(voxels):
+            self.level("target", v)
+            self.level("source", v)
+
+
+def prepare(source, target, init_T_target_source, stray_spacings: float = 4.0, stray_min_points: int = 3) -> Prepared:
+    """Check the inputs (clear errors naming them), estimate the scale, drop isolated stray returns.
+
+    A point is a stray return when its voxel of side stray_spacings x spacing holds fewer than
+    stray_min_points points: on a scanned surface such a voxel holds about stray_spacings^2 points.
+    """
+    src = as_points(source, "source")
+    tgt = as_points(target, "target")
+    init = as_transform(init_T_target_source if init_T_target_source is not None else np.eye(4), "init_T_target_source")
+    extent = robust_extent_mm(tgt)
+    spacing = point_spacing_mm(tgt, extent)
+    removed = (0, 0)
+    if stray_min_points > 1:
+        ms = density_mask(src, stray_spacings * spacing, stray_min_points)
+        mt = density_mask(tgt, stray_spacings * spacing, stray_min_points)
+        # A sparse cloud could lose most of itself: then it has no strays to speak of, keep it whole.
+        if ms.mean() > 0.5 and mt.mean() > 0.5:
+            removed = (int((~ms).sum()), int((~mt).sum()))
+            src, tgt = src[ms], tgt[mt]
+    return Prepared(src, tgt, init, extent, spacing, removed)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, weights: np.ndarray | None = None):
+    """(centroids, counts) of the occupied voxels; `weights` are counts already behind each input point."""
+    keys = voxel_keys(points, voxel)
+    uniq, inverse = np.unique(keys, return_inverse=True)
+    w = np.ones(len(points)) if weights is None else weights.astype(np.float64)
+    counts = np.bincount(inverse, weights=w, minlength=len(uniq))
+    cent = np.stack([np.bincount(inverse, weights=w * points[:, k], minlength=len(uniq)) for k in range(3)], axis=1)
+    return cent / counts[:, None], counts
+
+
+def density_mask(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
+    """True for points whose voxel holds at least min_points points: isolated stray returns fail it."""
+    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+    return counts[inverse] >= min_points

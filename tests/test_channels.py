@@ -1,0 +1,54 @@
+"""run_channels: both fine channels on one pair, in parallel threads or one after the other."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from registration import metrics, se3
+from registration.channels import run_channels
+from registration.icp import ICPConfig
+from registration.ndt import NDTConfig
+from registration.synthetic import make_pair
+
+OFFSET = {"rotation": "fixed", "rotation_deg": 10.0, "translation": "fixed", "translation_mm": 50.0}
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return make_pair(5, family="manifold", size_mm=200.0, n_points=20_000, noise_mm=0.05, **OFFSET)
+
+
+def test_returns_both_channels_aligned(pair):
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    icp, ndt = run_channels(pair.source, pair.target, init)
+    assert (icp.method, ndt.method) == ("multiscale_icp", "multiscale_ndt")
+    for r in (icp, ndt):
+        assert r.converged, r.message
+        assert metrics.gt_point_rmse_mm(pair.clean_source, r.T_target_source, pair.T_target_source) < 0.1
+        assert r.seconds > 0 and r.iterations
+
+
+def test_parallel_equals_sequential(pair):
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    a = run_channels(pair.source, pair.target, init, parallel=True)
+    b = run_channels(pair.source, pair.target, init, parallel=False)
+    for x, y in zip(a, b, strict=True):
+        assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-3
+
+
+def test_configs_reach_the_channels(pair):
+    icp, ndt = run_channels(
+        pair.source,
+        pair.target,
+        np.eye(4),
+        icp_config=ICPConfig(voxels_mm=[8.0, 4.0], final_level=False),
+        ndt_config=NDTConfig(resolutions_mm=[16.0, 8.0]),
+    )
+    assert [lv["voxel_mm"] for lv in icp.extra["levels"]] == [8.0, 4.0]
+    assert ndt.extra["resolutions_mm"] == [16.0, 8.0]
+
+
+def test_bad_input_raises_before_the_channels():
+    with pytest.raises(ValueError, match="target"):
+        run_channels(np.zeros((100, 3)), np.zeros((100, 4)), np.eye(4))

@@ -1,0 +1,71 @@
+"""Multi-scale ICP against ground truth on generated scan pairs (real Open3D, no mocks)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from registration import metrics, se3
+from registration.icp import ICPConfig, multiscale_icp
+from registration.synthetic import make_pair
+
+OFFSET = {"rotation": "fixed", "rotation_deg": 10.0, "translation": "fixed", "translation_mm": 50.0}
+
+
+def _pair(family, seed=3, **kw):
+    return make_pair(seed, family=family, size_mm=200.0, n_points=20_000, **OFFSET, **kw)
+
+
+def non_overlapping(pair):
+    """Two disjoint halves of one scan, 20 mm apart along its longest axis: no common surface at all."""
+    pts = pair.target
+    axis = int(np.argmax(np.ptp(pts, axis=0)))
+    mid = np.median(pts[:, axis])
+    return pts[pts[:, axis] < mid - 10.0], pts[pts[:, axis] > mid + 10.0]
+
+
+@pytest.mark.parametrize("family", ["bracket", "manifold", "gearbox_housing"])
+def test_recovers_offset_clean(family):
+    p = _pair(family)
+    r = multiscale_icp(p.source, p.target, np.eye(4))
+    assert r.converged, r.message
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 0.05
+    assert metrics.translation_error_mm(r.T_target_source, p.T_target_source) < 0.1
+    assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 0.05
+    assert r.fitness > 0.8 and np.isfinite(r.rmse_mm)
+    assert len(r.iterations) == len(r.extra["levels"]) >= 3 and all(n >= 1 for n in r.iterations)
+    assert se3.is_rigid(r.T_target_source)
+
+
+def test_noise_and_stray_returns_do_not_break_it():
+    p = _pair("bracket", noise_mm=0.1, outlier_fraction=0.02)
+    r = multiscale_icp(p.source, p.target, np.eye(4))
+    assert r.converged, r.message
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 0.05
+    assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 0.1
+    assert sum(r.extra["stray_removed"]) > 0
+
+
+def test_gicp_variant():
+    p = _pair("manifold")
+    r = multiscale_icp(p.source, p.target, np.eye(4), ICPConfig(method="gicp"))
+    assert r.converged, r.message
+    assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 0.1
+
+
+def test_non_overlapping_pair_is_not_trusted():
+    src, tgt = non_overlapping(_pair("bracket"))
+    r = multiscale_icp(src, tgt, np.eye(4))
+    assert not r.converged
+    assert r.fitness < 0.5
+    assert r.message
+
+
+def test_bad_input_names_it():
+    good = np.random.default_rng(0).normal(size=(100, 3))
+    with pytest.raises(ValueError, match="source"):
+        multiscale_icp(np.zeros((5, 2)), good, np.eye(4))
+    with pytest.raises(ValueError, match="target"):
+        multiscale_icp(good, np.full((100, 3), np.nan), np.eye(4))
+    with pytest.raises(ValueError, match="init_T_target_source"):
+        multiscale_icp(good, good, np.ones((4, 4)))
