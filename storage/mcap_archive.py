@@ -264,7 +264,10 @@ class _Out:
         tmp = self._atomic.__enter__()
         tmp.chmod(0o644)  # mkstemp makes it private; archives are read by other users and workers
         self._file = open(tmp, "wb")
-        self._w = McapWriter(self._file, chunk_size=self._chunk_size, compression=self._compression)
+        # Data-section CRC too: metadata and attachments sit outside the chunks, which carry their own CRCs.
+        self._w = McapWriter(
+            self._file, chunk_size=self._chunk_size, compression=self._compression, enable_data_crcs=True
+        )
         self._w.start(profile=self._profile, library=f"medpnet {code_version()['code_version']}")
         return self
 
@@ -356,10 +359,11 @@ def _scan(path: str | os.PathLike, recover: bool) -> _Contents:
     with open(path, "rb") as f:
         try:
             for rec in StreamReader(f, validate_crcs=True, record_size_limit=1 << 32).records:
+                # The summary repeats schemas and channels without a CRC: keep the data section's (first) copy.
                 if isinstance(rec, Schema):
-                    c.schemas[rec.id] = rec
+                    c.schemas.setdefault(rec.id, rec)
                 elif isinstance(rec, Channel):
-                    c.channels[rec.id] = rec
+                    c.channels.setdefault(rec.id, rec)
                 elif isinstance(rec, Message):
                     if rec.channel_id in c.channels:
                         c.messages.append(rec)

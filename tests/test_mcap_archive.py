@@ -177,14 +177,31 @@ def test_bad_files_name_the_file(tmp_path, content, problem):
         read_result_archive(path)
 
 
-def test_flipped_byte_is_caught_by_crc(tmp_path, clouds):
-    source, target = clouds
-    path = write_result_archive(tmp_path / "flip.mcap", _result(), source, target, {})
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    path.write_bytes(bytes(data))
-    with pytest.raises(ArchiveError, match="flip.mcap"):
-        read_result_archive(path)
+def test_no_flipped_byte_goes_unnoticed(tmp_path):
+    """Flip bytes all over a small archive: each read raises ArchiveError or returns exactly what was written."""
+    rng = np.random.default_rng(3)
+    source, target = rng.uniform(-100, 100, (300, 3)), rng.uniform(-100, 100, (200, 3))
+    path = write_result_archive(
+        tmp_path / "flip.mcap", _result(), source, target, {"x": 1}, residuals=np.zeros(300), attachments={"a": "b"}
+    )
+    good, data = read_result_archive(path), path.read_bytes()
+    errors = same = 0
+    for i in sorted(rng.choice(len(data), size=250, replace=False)):
+        flipped = bytearray(data)
+        flipped[i] ^= 0x5A
+        path.write_bytes(bytes(flipped))
+        try:
+            got = read_result_archive(path)
+        except ArchiveError as e:
+            assert "flip.mcap" in str(e)
+            errors += 1
+            continue
+        # a flip in the summary or index section (which the reader does not use) changes nothing
+        assert got.result.to_json() == good.result.to_json() and got.metadata == good.metadata, f"byte {i}"
+        assert got.attachments == good.attachments and np.array_equal(got.aligned_source, good.aligned_source)
+        assert np.array_equal(got.residuals, good.residuals) and np.array_equal(got.target, good.target)
+        same += 1
+    assert errors > same > 0
 
 
 def test_exception_mid_write_leaves_the_old_file(tmp_path, clouds):
