@@ -69,14 +69,18 @@ class FusionConfig(Config):
     # epsilon filter
     epsilon_filter: bool = Field(True, description="refine the blend by the residual-driven epsilon filter")
     alpha_offsets: list[float] = Field(default_factory=lambda: [-0.25, -0.1, 0.1, 0.25])
-    n_eval_points: int = Field(2000, ge=100, description="source points the filter's iterations score")
-    n_check_points: int = Field(8000, ge=100, description="source points of the final never-worse check")
-    max_target_points: int = Field(60000, ge=1000, description="target points kept for the residual surface")
+    n_eval_points: int = Field(4000, ge=100, description="source points the filter's iterations score")
+    n_check_points: int = Field(15000, ge=100, description="source points of the final never-worse check")
+    max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
-    trunc_spacing: float = Field(4.0, gt=0, description="residual truncation, in target point spacings")
-    trunc_min_mm: float = Field(0.5, gt=0, description="residual truncation, at least this (mm)")
-    max_iterations: int = Field(10, ge=0, description="epsilon updates (Gauss-Newton proposals)")
-    pattern_rounds: int = Field(1, ge=0, description="rounds of +-step proposals on the 6 SE(3) axes")
+    trunc_spacing: float = Field(1.5, gt=0, description="residual truncation, in target point spacings")
+    trunc_min_mm: float = Field(0.3, gt=0, description="residual truncation, at least this (mm)")
+    alpha_iterations: int = Field(4, ge=0, description="self-updating weight steps (the step halves each time)")
+    alpha_step: float = Field(0.125, gt=0, le=0.5, description="first weight step")
+    # Off by default: on sparse scans the residual's own minimum sits off the truth by more than the channels do
+    # (bench: GT error 0.0103 -> 0.069 mm on one pair), so free corrections only chase that bias.
+    max_iterations: int = Field(0, ge=0, description="free epsilon updates (point-to-plane Gauss-Newton proposals)")
+    pattern_rounds: int = Field(0, ge=0, description="rounds of free +-step proposals on the 6 SE(3) axes")
     step_rot_deg: float = Field(0.01, gt=0)
     step_trans_mm: float = Field(0.01, gt=0)
     min_fitness_ratio: float = Field(0.5, ge=0, le=1, description="below this x the better fitness: not converged")
@@ -239,6 +243,43 @@ def make_triple(
         centroid=c,
         radius_mm=float(np.sqrt(np.mean(np.sum((source - c) ** 2, axis=1)))),
     )
+
+
+def generate_triples(
+    n: int,
+    seed: int = 0,
+    pair_overrides: dict | None = None,
+    noise_levels_mm: tuple[float, ...] = (0.0, 0.05, 0.1),
+    init_max_deg: float = 3.0,
+    init_max_mm: float = 3.0,
+    icp_config=None,
+    ndt_config=None,
+    config: FusionConfig | None = None,
+    progress=None,
+) -> list[FusionTriple]:
+    """Training triples: generated pairs (make_pair) through the real channels from a coarse-sized initial error.
+
+    Pair i uses seed `seed + i` and noise noise_levels_mm[i % len]; the initial guess is the ground truth off by a
+    rotation U[0, init_max_deg] about a random axis through the part and a shift U[-init_max_mm, init_max_mm] per axis.
+    """
+    from registration.channels import run_channels
+    from registration.synthetic import make_pair
+
+    out = []
+    for i in range(n):
+        s = seed + i
+        pair = make_pair(s, **{"noise_mm": noise_levels_mm[i % len(noise_levels_mm)], **(pair_overrides or {})})
+        rng = np.random.default_rng([s, 23])
+        R = se3.rotation_about_axis(se3.random_unit_vector(rng), rng.uniform(0, init_max_deg))
+        # Rotate about the part (the aligned source centroid), not the sensor origin hundreds of mm away.
+        c = se3.apply(pair.T_target_source, pair.source).mean(axis=0)
+        off = se3.make_T(R, c - R @ c + rng.uniform(-init_max_mm, init_max_mm, 3))
+        init = off @ pair.T_target_source
+        icp, ndt = run_channels(pair.source, pair.target, init, icp_config=icp_config, ndt_config=ndt_config)
+        out.append(make_triple(pair.source, pair.target, icp, ndt, pair.T_target_source, config))
+        if progress is not None:
+            progress(1)
+    return out
 
 
 # ---------------------------------------------------------------------------------------- training
@@ -479,15 +520,18 @@ def epsilon_filter(
     config: FusionConfig | None = None,
     guard: tuple[str, ...] = ("icp", "ndt"),
     check_scores: dict[str, float] | None = None,
+    channels: tuple[np.ndarray, np.ndarray] | None = None,
+    alphas: dict[str, float] | None = None,
 ) -> tuple[np.ndarray, dict]:
     """Self-updating filter: start from the best candidate, iterate corrections epsilon, keep the lowest residual.
 
-    Candidates are named transforms (the MLP blend, alpha variants, each channel alone). Each iteration proposes
-    epsilon corrections (the point-to-plane Gauss-Newton step and its half, then +-steps on the six SE(3) axes)
-    applied as T <- exp(epsilon) T and keeps the one with the lowest truncated residual RMSE on a source sample;
-    the step shrinks when nothing improves. A final check on a larger sample returns the best of the refined
-    transform, the start and the `guard` candidates (already scored there: `check_scores`), so the result is never
-    worse by residual than any guarded candidate (the channels).
+    Candidates are named transforms (the MLP blend, alpha variants, each channel alone); `alphas` says which lie
+    on the geodesic between `channels` (T_icp, T_ndt) and where. From the best of them the weight is updated by
+    +-step with the step halving each iteration, keeping whichever scores the lowest truncated residual RMSE on
+    a source sample. Optional free corrections follow (config.max_iterations point-to-plane Gauss-Newton steps,
+    config.pattern_rounds of +-steps on the six SE(3) axes, each applied as T <- exp(epsilon) T). A final check
+    on a larger sample returns the best of the result, the start and the `guard` candidates (already scored
+    there: `check_scores`), so the result is never worse by residual than any guarded candidate (the channels).
     """
     config = config or FusionConfig()
     eval_pts = sample_points(source, config.n_eval_points, config.seed + 1)
@@ -499,6 +543,21 @@ def epsilon_filter(
     T, best = candidates[start], scores[start]
     history = [best]
     evaluations = len(scores)
+    alpha = None
+    it_alpha = 0
+    if channels is not None and alphas and start in alphas:
+        alpha, step = alphas[start], config.alpha_step
+        for it_alpha in range(1, config.alpha_iterations + 1):  # noqa: B007 - the count is reported
+            for a in (alpha - step, alpha + step):
+                if not 0.0 <= a <= 1.0:
+                    continue
+                T_try = se3.interpolate(channels[0], channels[1], a)
+                s = surface.score(se3.apply(T_try, eval_pts))
+                evaluations += 1
+                if s < best - 1e-12:
+                    T, best, alpha = T_try, s, a
+            history.append(best)
+            step /= 2
     steps = np.array([np.radians(config.step_rot_deg)] * 3 + [config.step_trans_mm] * 3)
     it_gn = it_pat = 0
     while it_gn < config.max_iterations:
@@ -556,7 +615,8 @@ def epsilon_filter(
         "evaluations": evaluations,
         "epsilon_rot_deg": float(np.degrees(np.linalg.norm(eps[:3]))),
         "epsilon_trans_mm": float(np.linalg.norm(eps[3:])),
-        "iterations": it_gn + it_pat,
+        "alpha": alpha,
+        "iterations": it_alpha + it_gn + it_pat,
     }
     return T_pick, info
 
@@ -591,17 +651,23 @@ def fuse_transforms(
         alpha = float(model.predict_alpha(feats)[0])
     else:
         alpha = 0.5
+    on_geodesic = None
     if len(valid) == 2:
         blend = se3.interpolate(valid["icp"], valid["ndt"], alpha)
         candidates = {"mlp": blend, **valid}
+        on_geodesic = {"mlp": alpha, "icp": 0.0, "ndt": 1.0}
         for off in config.alpha_offsets:
             a = float(np.clip(alpha + off, 0.0, 1.0))
             candidates[f"alpha{a:.2f}"] = se3.interpolate(valid["icp"], valid["ndt"], a)
+            on_geodesic[f"alpha{a:.2f}"] = a
+        pair = (valid["icp"], valid["ndt"])
     else:
         blend = next(iter(valid.values()))
-        candidates = dict(valid)
+        candidates, on_geodesic, pair = dict(valid), None, None
     if config.epsilon_filter:
-        T, info = epsilon_filter(source, surface, candidates, config, check_scores=ch_scores)
+        T, info = epsilon_filter(
+            source, surface, candidates, config, check_scores=ch_scores, channels=pair, alphas=on_geodesic
+        )
     else:
         T, info = blend, {"picked": "mlp"}
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
@@ -609,7 +675,15 @@ def fuse_transforms(
     converged = bool(
         (icp.converged or ndt.converged) and fitness > 0 and fitness >= config.min_fitness_ratio * min(best_fit, 1.0)
     )
-    msg = f"alpha={alpha:.3f}, picked {info.get('picked')}"
+    # The weight actually applied: where on the ICP-NDT geodesic the filter's pick lies.
+    picked = info.get("picked")
+    if on_geodesic is None:
+        final_alpha = alpha
+    elif picked == "epsilon":
+        final_alpha = info["alpha"] if info.get("alpha") is not None else on_geodesic.get(info.get("start"), alpha)
+    else:
+        final_alpha = on_geodesic.get(picked, alpha)
+    msg = f"mlp alpha={alpha:.3f}, final alpha={final_alpha:.3f}, picked {picked}"
     if not converged:
         msg += "; not converged: " + (
             "neither channel converged" if not (icp.converged or ndt.converged) else "low fitness"
@@ -624,8 +698,9 @@ def fuse_transforms(
         iterations=[int(info.get("iterations", 0))],
         message=msg,
         extra={
-            "weights": {"icp": 1.0 - alpha, "ndt": alpha},
-            "alpha": alpha,
+            "weights": {"icp": 1.0 - final_alpha, "ndt": final_alpha},
+            "alpha": alpha,  # the MLP's (0.5 without it)
+            "final_alpha": final_alpha,
             "channel_scores_mm": {k: float(v) for k, v in ch_scores.items()},
             "spacing_mm": surface.spacing_mm,
             "trunc_mm": surface.trunc_mm,

@@ -149,10 +149,21 @@ def test_epsilon_filter_never_worse_than_better_channel(views, seed):
     pts = sample_points(source, config.n_check_points, config.seed)
     score = {k: surface.score(se3.apply(s.T_target_source, pts)) for k, s in (("icp", icp), ("ndt", ndt), ("f", fused))}
     assert score["f"] <= min(score["icp"], score["ndt"]) + 1e-12
-    # Off by tenths of a millimetre, the filter closes most of the gap to the truth.
+    # On the geodesic between the channels, it is never worse than the worse one against the truth either.
     err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("icp", icp), ("ndt", ndt))}
-    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.5 * min(err.values())
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) <= max(err.values()) + 1e-9
     assert fused.converged and fused.method == "fused"
+
+
+def test_free_epsilon_corrections_close_the_gap_to_the_truth(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(11)
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.2, 0.3)), _stage("ndt", _perturb(T_gt, rng, 0.2, 0.3))
+    config = FusionConfig(use_model=False, max_iterations=10, pattern_rounds=2)
+    fused = fuse_transforms(source, target, icp, ndt, config)
+    err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("icp", icp), ("ndt", ndt))}
+    # Dense, clean views: here the residual's minimum is the truth, so Gauss-Newton epsilon steps reach it.
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.3 * min(err.values())
 
 
 def test_one_broken_channel_falls_back_and_both_broken_is_not_converged(views):
@@ -162,7 +173,7 @@ def test_one_broken_channel_falls_back_and_both_broken_is_not_converged(views):
     broken = _stage("ndt", np.full((4, 4), np.nan), converged=False)
     fused = fuse_transforms(source, target, good, broken, FusionConfig(use_model=False))
     assert se3.is_rigid(fused.T_target_source) and fused.extra["weights"]["ndt"] == 0.0
-    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.05
+    np.testing.assert_allclose(fused.T_target_source, good.T_target_source, atol=1e-9)
     none = fuse_transforms(source, target, broken, broken, FusionConfig(use_model=False))
     assert not none.converged and se3.is_rigid(none.T_target_source)
 
