@@ -50,6 +50,7 @@ CREATE TABLE IF NOT EXISTS pairs (
 CREATE INDEX IF NOT EXISTS pairs_date ON pairs (scan_date);
 CREATE INDEX IF NOT EXISTS pairs_part ON pairs (part_serial);
 CREATE INDEX IF NOT EXISTS pairs_status ON pairs (status);
+PRAGMA user_version = 1;
 """
 
 

@@ -91,10 +91,20 @@ N_WORKERS = 4
 
 def _worker(path: str, wid: int, out: mp.Queue) -> None:
     cat = Catalog(path, busy_timeout_s=30)
-    won = []
+    won, failed = [], []
     for i in range(N_PAIRS):
         k = _key(i)
         if cat.claim(k, f"p{i}", part=f"SN{i % 7}", date=f"2026-12-{1 + i % 28:02d}", worker=f"w{wid}"):
+            if i % 5 == 0 and i not in failed and cat.get(k).attempts == 1:
+                cat.mark_failed(k, f"transient error in w{wid}")  # a failed pair goes back to the pool
+                failed.append(i)
+                continue
+            won.append(i)
+            cat.mark_done(k, {"worker": wid, "i": i}, archive=f"results/p{i}.mcap")
+    # a second pass, as the next run does: only the failed pairs are claimable again
+    for i in range(N_PAIRS):
+        k = _key(i)
+        if cat.claim(k, f"p{i}", worker=f"w{wid}"):
             won.append(i)
             cat.mark_done(k, {"worker": wid, "i": i}, archive=f"results/p{i}.mcap")
     out.put((wid, won))
@@ -120,6 +130,8 @@ def test_concurrent_processes_lose_nothing_and_duplicate_nothing(tmp_path):
     # each row was done by the worker that won its claim
     owner = {i: w for w, won in results.items() for i in won}
     assert all(r.metrics["worker"] == owner[int(r.pair_id[1:])] for r in rows)
+    assert {int(r.pair_id[1:]) for r in rows if r.attempts == 2} == set(range(0, N_PAIRS, 5))
+    assert all(r.attempts == 1 for r in rows if int(r.pair_id[1:]) % 5) and all(r.error is None for r in rows)
     with sqlite3.connect(path) as conn:
         assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert conn.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == N_PAIRS
