@@ -85,8 +85,9 @@ def test_result_archive_round_trip(tmp_path, clouds):
     assert np.array_equal(back.T_target_source, result.T_target_source)
     assert back.stages["ndt"].rmse_mm == float("inf") and back.stages["coarse"].extra["hypotheses"] == [0.5, 0.7]
     # points: float32 values of the aligned source, residuals float32
-    expected = se3.apply(result.T_target_source, source).astype(np.float32)
-    assert aligned.dtype == np.float64 and np.array_equal(aligned, expected.astype(np.float64))
+    expected = se3.apply(result.T_target_source, source)
+    assert aligned.dtype == np.float64 and np.array_equal(aligned, aligned.astype(np.float32))  # float32 values
+    assert np.abs(aligned - expected).max() <= 3e-5  # float32 rounding at 200-400 mm
     assert np.array_equal(res, residuals.astype(np.float32).astype(np.float64))
     full = read_result_archive(path)
     assert np.array_equal(full.target, target.astype(np.float32).astype(np.float64))
