@@ -82,15 +82,56 @@ class BenchFile:
 
     @property
     def rows(self) -> list[dict]:
-        rows = (self.data or {}).get("rows")
-        return [r for r in rows if isinstance(r, dict)] if isinstance(rows, list) else []
+        """The file's "rows"; or rows derived from a {condition: {method: {metrics}}} table such as "table4"."""
+        data = self.data or {}
+        rows = data.get("rows")
+        if isinstance(rows, list):
+            return [r for r in rows if isinstance(r, dict)]
+        for key in TABLE_KEYS:
+            if isinstance(data.get(key), dict):
+                return rows_from_table(data[key])
+        return []
 
     def provenance(self) -> str:
         """'machine ..., started ...' as the file records them."""
         if self.data is None:
             return f"{self.path.name}: {self.problem}"
-        started = self.data.get("started") or "unknown"
+        started = started_text(self.data)
         return f"{self.path.name}, machine: {machine_text(self.data.get('machine'))}, started: {started}"
+
+
+def started_text(data: dict | None) -> str:
+    """When the bench ran: "started", or the names other benches use for it."""
+    for key in ("started", "created", "started_at", "date"):
+        if (data or {}).get(key):
+            return str(data[key])
+    return "unknown"
+
+
+# A bench may write a table as {condition: {method: {metric: value}}} instead of rows; metric names it may use.
+TABLE_KEYS = ("table4", "table")
+ROW_ALIASES = {
+    "rot_rmse_deg": ("rot_rmse_deg", "rotation_rmse_deg"),
+    "rmse_mm": ("rmse_mm", "gt_point_rmse_mm", "gt_rmse_mm"),
+    "seconds": ("seconds", "seconds_mean", "seconds_median"),
+    "recall": ("recall",),
+}
+
+
+def rows_from_table(table: dict) -> list[dict]:
+    """Rows {method, condition, ...} out of {condition: {method: {metrics}}}, metric names normalised."""
+    rows = []
+    for condition, methods in table.items():
+        if not isinstance(methods, dict):
+            continue
+        for method, metrics in methods.items():
+            if not isinstance(metrics, dict):
+                continue
+            row = {"method": str(method), "condition": str(condition), **metrics}
+            for name, aliases in ROW_ALIASES.items():
+                row[name] = next((metrics[a] for a in aliases if a in metrics), None)
+            rows.append(row)
+    return rows
 
 
 def machine_text(machine) -> str:
@@ -98,7 +139,18 @@ def machine_text(machine) -> str:
     if not machine:
         return "unknown"
     if isinstance(machine, dict):
-        keys = ("cpu", "processor", "cpu_model", "cores", "cpu_count", "logical_cpus", "memory_gb", "ram_gb", "gpu")
+        keys = (
+            "cpu",
+            "processor",
+            "cpu_model",
+            "cores",
+            "cpus",
+            "cpu_count",
+            "logical_cpus",
+            "memory_gb",
+            "ram_gb",
+            "gpu",
+        )
         parts = [f"{k} {machine[k]}" for k in keys if machine.get(k) not in (None, "")]
         parts += [f"{k} {v}" for k, v in machine.items() if k not in keys and isinstance(v, str | int | float)][:4]
         return ", ".join(parts)[:200] or "unknown"
@@ -435,29 +487,50 @@ def table4(doc: Doc, med: BenchFile) -> None:
     )
 
 
-def generic_sections(doc: Doc, bf: BenchFile, skip_rows: bool) -> None:
-    """The file's ratios and any other list of records it carries, as tables."""
+SKIP_KEYS = {"rows", "machine", "started", "created", "per_pair", *TABLE_KEYS}
+
+
+def flatten(d: dict, prefix: str = "", depth: int = 3) -> list[tuple[str, object]]:
+    """Scalar leaves of nested dicts as ("a.b.c", value); short scalar lists as JSON; record lists skipped."""
+    out: list[tuple[str, object]] = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict) and depth > 1:
+            out += flatten(v, key + ".", depth - 1)
+        elif isinstance(v, list):
+            if len(v) <= 8 and all(v_ is None or isinstance(v_, str | int | float) for v_ in v):
+                out.append((key, json.dumps(v)))
+        elif not isinstance(v, dict):
+            out.append((key, v))
+    return out
+
+
+def generic_sections(doc: Doc, bf: BenchFile) -> None:
+    """Everything else the file records: ratios and targets first, then other values and record lists."""
     if bf.data is None:
         return
-    ratios = bf.data.get("ratios")
-    if isinstance(ratios, dict) and ratios:
-        doc.h(3, f"{bf.name}: ratios")
-        doc.table(
-            ["ratio", "value"],
-            [[str(k), fmt(v) if not isinstance(v, dict | list) else json.dumps(v)] for k, v in ratios.items()],
-        )
-    for key, value in bf.data.items():
-        if key in ("ratios", "machine", "started") or (key == "rows" and skip_rows):
-            continue
-        if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+    order = {"ratios": 0, "targets": 1}
+    keys = sorted((k for k in bf.data if k not in SKIP_KEYS), key=lambda k: order.get(k, 2))
+    scalars = [(k, v) for k, v in bf.data.items() if k not in SKIP_KEYS and not isinstance(v, dict | list)]
+    if scalars:
+        doc.h(3, f"{bf.name}: run")
+        doc.table(["key", "value"], [[str(k), fmt(v)] for k, v in scalars])
+    for key in keys:
+        value = bf.data[key]
+        if isinstance(value, dict):
+            leaves = flatten(value)
+            if leaves:
+                doc.h(3, f"{bf.name}: {key}")
+                doc.table(["key", "value"], [[k, fmt(v)] for k, v in leaves[:60]])
+                if len(leaves) > 60:
+                    doc.p(f"({len(leaves) - 60} more in {bf.path.name})")
+        elif isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
             cols = list(dict.fromkeys(k for v in value for k in v if not isinstance(v[k], dict | list)))[:12]
             doc.h(3, f"{bf.name}: {key}")
             shown = value[:40]
             doc.table(cols, [[fmt(v.get(c)) if v.get(c) is not None else "" for c in cols] for v in shown])
             if len(value) > len(shown):
                 doc.p(f"({len(value) - len(shown)} more rows in {bf.path.name})")
-        elif isinstance(value, str | int | float) and key not in ("rows",):
-            doc.p(f"{bf.name}: **{key}** = {fmt(value)}")
 
 
 # ---------- plots ----------
@@ -600,14 +673,32 @@ def plot_scale(fine: BenchFile, path: Path) -> bool:
     return True
 
 
-ABLATION_KEYS = ("ablation", "fusion_ablation", "per_pair", "pairs")
+ABLATION_KEYS = ("ablation", "fusion_ablation", "pairs")
 CHANNELS = {"icp": ("icp",), "ndt": ("ndt",), "fused": ("fused", "medpnet", "mdr")}
-METRICS = ("rmse_mm", "gt_rmse_mm", "rot_err_deg", "rot_error_deg", "err", "error")
+METRIC_LABEL = {
+    "rmse_mm": "ground-truth point RMSE (mm)",
+    "gt_rmse_mm": "ground-truth point RMSE (mm)",
+    "mm": "ground-truth point RMSE (mm)",
+    "rot_err_deg": "rotation error (deg)",
+    "rot_error_deg": "rotation error (deg)",
+}
+METRICS = ("rmse_mm", "gt_rmse_mm", "mm", "rot_err_deg", "rot_error_deg", "err", "error")
 
 
 def ablation_entries(med: BenchFile) -> list[dict]:
+    """Per-pair records: a list, or {"pairs": list | {condition: list}} (the condition is kept on each)."""
     for key in ABLATION_KEYS:
         v = (med.data or {}).get(key)
+        if isinstance(v, dict):
+            v = next((v[k] for k in ABLATION_KEYS if k in v), None)
+        if isinstance(v, dict):
+            return [
+                {"condition": str(cond), **e}
+                for cond, entries in v.items()
+                if isinstance(entries, list)
+                for e in entries
+                if isinstance(e, dict)
+            ]
         if isinstance(v, list):
             return [e for e in v if isinstance(e, dict)]
     return []
@@ -651,26 +742,34 @@ def plot_ablation(med: BenchFile, path: Path) -> bool:
         pts = [(x, y) for x, y in zip(xs, ys, strict=True) if y is not None and y > 0]
         if pts:
             axes[0].plot(*zip(*pts, strict=True), ls="", marker=marker, label=channel, alpha=0.8)
+    label = METRIC_LABEL.get(metric, metric or "error")
     axes[0].set_yscale("log")
-    axes[0].set_xlabel("pair")
-    axes[0].set_ylabel(metric or "error")
+    axes[0].set_xlabel("pair" + (" (conditions in file order)" if any("condition" in e for e in entries) else ""))
+    axes[0].set_ylabel(label)
     _legend(axes[0], fontsize=8)
     axes[0].set_title("each channel and the fused result, per pair")
-    best, fused = [], []
+    points: dict[str, list[tuple[float, float]]] = {}
+    no_worse = []
     for e in entries:
         i, n, f = (_channel(e, c, metric) for c in ("icp", "ndt", "fused"))
         if i is not None and n is not None and f is not None and min(i, n) > 0 and f > 0:
-            best.append(min(i, n))
-            fused.append(f)
-    if best:
-        axes[1].loglog(best, fused, "o", alpha=0.7)
-        lo, hi = min(best + fused), max(best + fused)
+            points.setdefault(str(e.get("condition", "pairs")), []).append((min(i, n), f))
+            # The bench's own verdict (it may allow a tolerance), else strictly no worse.
+            flag = e.get("fused_ge_better")
+            no_worse.append(bool(flag) if isinstance(flag, bool) else f <= min(i, n) * (1 + 1e-9))
+    if points:
+        for cond, pts in points.items():
+            axes[1].loglog(*zip(*pts, strict=True), "o", alpha=0.7, label=cond)
+        flat = [v for pts in points.values() for p in pts for v in p]
+        lo, hi = min(flat), max(flat)
         axes[1].plot([lo, hi], [lo, hi], "k--", lw=1, label="fused = better channel")
-        share = sum(f <= b * (1 + 1e-9) for f, b in zip(fused, best, strict=True)) / len(best)
-        axes[1].set_title(f"fused no worse than the better channel\non {share:.0%} of {len(best)} pairs", fontsize=11)
+        share = sum(no_worse) / len(no_worse)
+        axes[1].set_title(
+            f"fused no worse than the better channel\non {share:.0%} of {len(no_worse)} pairs", fontsize=11
+        )
         _legend(axes[1], fontsize=8)
-    axes[1].set_xlabel(f"better channel's {metric or 'error'}")
-    axes[1].set_ylabel(f"fused {metric or 'error'}")
+    axes[1].set_xlabel(f"better channel: {label}")
+    axes[1].set_ylabel(f"fused: {label}")
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
     fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
@@ -749,7 +848,11 @@ def build_report(
 
     doc.h(2, "Everything else the benchmarks recorded")
     for bf in files.values():
-        generic_sections(doc, bf, skip_rows=bf.name in ("coarse", "fine", "medpnet"))
+        generic_sections(doc, bf)
+        if bf.name not in ("coarse", "fine", "medpnet") and isinstance((bf.data or {}).get("rows"), list) and bf.rows:
+            cols = list(dict.fromkeys(k for r in bf.rows for k in r if not isinstance(r[k], dict | list)))[:12]
+            doc.h(3, f"{bf.name}: rows")
+            doc.table(cols, [[fmt(r.get(c)) if r.get(c) is not None else "" for c in cols] for r in bf.rows[:60]])
     advance(1)
 
     md, page = out_dir / "report.md", out_dir / "report.html"

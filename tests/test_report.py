@@ -163,3 +163,34 @@ def test_report_command(bench_dir, tmp_path):
     result = CliRunner().invoke(app, ["report", str(bench_dir), "--out", str(tmp_path / "r")])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "r" / "report.html").is_file() and "report.md" in result.output
+
+
+def test_report_reads_table_shaped_bench_files(tmp_path):
+    # bench/medpnet.py writes {condition: {method: {metrics}}} and per-condition ablation lists.
+    table4 = {
+        cond: {
+            m: {"n": 8, "rotation_rmse_deg": v * k, "gt_point_rmse_mm": v / 10, "recall": 1.0, "seconds_mean": 2.0}
+            for m, v in (("medpnet", 0.05), ("icp", 0.5), ("open3d_fpfh_ransac_icp", 1.0))
+        }
+        for cond, k in (("clean", 1), ("noisy", 2))
+    }
+    pairs = {
+        c: [{"pair": i, "icp_mm": 0.02 + i / 100, "ndt_mm": 0.03, "fused_mm": 0.02} for i in range(4)] for c in table4
+    }
+    data = {
+        "created": STARTED,
+        "machine": {"cpus": 2, "platform": "Linux"},
+        "table4": table4,
+        "ablation": {"fused_ge_better_fraction": 1.0, "pairs": pairs},
+        "ratios": {"peer_time_over_medpnet_clean": 1.5},
+        "targets": {"rotation_rmse_clean_le_0.1deg": True},
+    }
+    (tmp_path / "medpnet.json").write_text(json.dumps(data))
+    paths = report.build_report(tmp_path, tmp_path / "out")
+    md = paths["report.md"].read_text()
+    row = next(line for line in md.splitlines() if line.startswith("| medpnet | here"))
+    assert "| 0.05 | 0.005 | 1 | 2 | 0.1 |" in row and "0.0426x" in row
+    assert "cpus 2" in md and STARTED in md
+    assert "rotation_rmse_clean_le_0.1deg | True" in md and "ablation: fused_ge_better_fraction" not in md
+    assert "fused_ge_better_fraction" in md
+    assert "fused_vs_channels.png" in paths
