@@ -127,7 +127,11 @@ def read_inbox_part(part_dir: str | os.PathLike) -> SensorLog:
 
 @dataclass
 class _Tf:
-    """Time-stamped parent <- child transforms, looked up as tf2 does (latest at or before t, else earliest)."""
+    """Time-stamped parent <- child transforms, looked up at a stamp as tf2 does.
+
+    Between two samples of the same edge the pose is interpolated on SE(3) (a robot moving while it
+    scans); before the first or after the last sample the nearest one holds (static transforms).
+    """
 
     edges: dict[str, list[tuple[int, str, np.ndarray]]] = field(default_factory=dict)
 
@@ -139,8 +143,16 @@ class _Tf:
         if not options:
             return None
         before = [o for o in options if o[0] <= stamp]
-        s, parent, T = max(before, key=lambda o: o[0]) if before else min(options, key=lambda o: o[0])
-        return parent, T
+        after = [o for o in options if o[0] > stamp]
+        if not before:
+            return min(after, key=lambda o: o[0])[1:]
+        t0, parent, T0 = max(before, key=lambda o: o[0])
+        if t0 == stamp or not after:
+            return parent, T0
+        t1, parent1, T1 = min(after, key=lambda o: o[0])
+        if parent1 != parent:  # the tree was re-parented between samples: no interpolation across it
+            return parent, T0
+        return parent, se3.interpolate(T0, T1, (stamp - t0) / (t1 - t0))
 
     def chain(self, frame: str, stamp: int) -> list[tuple[str, np.ndarray]]:
         """[(parent, T_parent_frame), (grandparent, T_grandparent_parent), ...] up to the root."""

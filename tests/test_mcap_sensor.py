@@ -250,11 +250,12 @@ def _write_ros2_recording(path, views, chunk_size=1 << 20):
         tf_schema = w.register_msgdef("tf2_msgs/msg/TFMessage", TFMESSAGE)
         w.write_message("/tf_static", tf_schema, {"transforms": [_ros_tf(0, "tool0", "scanner", T_TCP_SENSOR)]}, 1)
         for v in views:
-            # the robot reports its pose slightly before the scan; an older pose must not be used
+            # the robot moves (an older pose, which must not be used), then holds still while it scans
             old = {"transforms": [_ros_tf(v.stamp_ns - 10**9, "base_link", "tool0", np.eye(4))]}
             w.write_message("/tf", tf_schema, old, v.stamp_ns - 10**9)
-            pose = {"transforms": [_ros_tf(v.stamp_ns - 10**6, "base_link", "tool0", v.T_world_tcp)]}
-            w.write_message("/tf", tf_schema, pose, v.stamp_ns - 10**6)
+            for dt in (-(10**6), 10**6):
+                pose = {"transforms": [_ros_tf(v.stamp_ns + dt, "base_link", "tool0", v.T_world_tcp)]}
+                w.write_message("/tf", tf_schema, pose, v.stamp_ns + dt)
             rec = np.zeros(len(v.points) + 1, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("i", "<f4")])
             for j, axis in enumerate("xyz"):
                 rec[axis][:-1] = v.points[:, j] / 1000.0
@@ -377,3 +378,21 @@ def test_own_sensor_log_reads_as_a_recording(tmp_path):
         assert np.allclose(w.T_world_tcp, v.T_world_tcp, atol=1e-9) and np.allclose(
             w.T_tcp_sensor, T_TCP_SENSOR, atol=1e-9
         )
+
+
+def test_pose_of_a_moving_robot_is_interpolated_at_the_scan_stamp(tmp_path):
+    """TCP samples 10 ms either side of the scan: the pose at the scan is the SE(3) midpoint."""
+    rng = np.random.default_rng(5)
+    A = _T(rng)
+    B = A @ se3.make_T(se3.rot_z(2.0), [5.0, 0.0, 1.0])
+    t = 1_765_600_000_000_000_000
+    path = tmp_path / "moving.mcap"
+    with _Out(path, profile="") as out:
+        out.metadata("cell", {"units": "mm", "part_serial": "SN-MOVE"})
+        out.proto("/tf", frame_transform_msg(T_TCP_SENSOR, "tool0", "scanner", 0), 0)
+        out.proto("/tf", frame_transform_msg(A, "world", "tool0", t - 10**7), t - 10**7)
+        out.proto("/tf", frame_transform_msg(B, "world", "tool0", t + 10**7), t + 10**7)
+        out.proto("/points", point_cloud_msg(rng.uniform(-50, 50, (100, 3)), "scanner", t), t)
+    (view,) = read_recording(path).views
+    assert np.allclose(view.T_world_tcp, se3.interpolate(A, B, 0.5), atol=1e-9)
+    assert np.allclose(view.T_tcp_sensor, T_TCP_SENSOR, atol=1e-9)  # one static sample holds at any time
