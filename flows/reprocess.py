@@ -82,9 +82,14 @@ def run_spec(settings) -> RunSpec:
     # The registry's champions (the shipped weights until a retraining promotes one), unless the config names files.
     registry = ModelRegistry(storage.models_root)
     run_config = pipeline.model_copy(deep=True)
+    from storage.models import RegistryError
+
     for name, section in (("coarse", run_config.coarse), ("fusion", run_config.fusion)):
         if hasattr(section, "model_path") and section.model_path is None:
-            section.model_path = str(registry.champion(name)[1])
+            try:
+                section.model_path = str(registry.champion(name)[1])
+            except RegistryError:
+                pass  # no champion and nothing shipped: load_models names the missing file
     models = load_models(run_config)
     return RunSpec(
         pipeline_config=run_config.model_dump(mode="json"),
@@ -144,7 +149,7 @@ def claim_pairs(catalog, spec: RunSpec, refs: list[PairRef], force: bool, owner:
     return todo, skipped
 
 
-def _submit_pair(ref: PairRef, spec: RunSpec, config: FlowsConfig) -> list:
+def _submit_pair(ref: PairRef, spec: RunSpec, config: FlowsConfig, overwrite: bool) -> list:
     """Submit one pair's chain of Ray tasks; returns [(stage, future)] in order."""
     from prefect_ray.context import remote_options
 
@@ -176,7 +181,7 @@ def _submit_pair(ref: PairRef, spec: RunSpec, config: FlowsConfig) -> list:
     chain.append(("fuse", fused))
     task, res = opts(archive_task, config.archive)
     with remote_options(**res.remote_options()):
-        done = task.submit(pair, coarse, icp, ndt, fused, spec, pair_name=name)
+        done = task.submit(pair, coarse, icp, ndt, fused, spec, overwrite=overwrite, pair_name=name)
     chain.append(("archive", done))
     return chain
 
@@ -199,7 +204,9 @@ def _outcome(chain: list) -> tuple[str, object]:
     return "done", stats
 
 
-def run_pairs(refs: list[PairRef], spec: RunSpec, config: FlowsConfig, on_done=None) -> tuple[dict, int]:
+def run_pairs(
+    refs: list[PairRef], spec: RunSpec, config: FlowsConfig, on_done=None, force: bool = False
+) -> tuple[dict, int]:
     """Run the pairs with at most `max_pairs_in_flight` chains on Ray.
 
     Returns ({pair_id: (status, metrics or error)}, number of resubmissions of lost pairs).
@@ -215,7 +222,8 @@ def run_pairs(refs: list[PairRef], spec: RunSpec, config: FlowsConfig, on_done=N
         while queue and len(running) < config.max_pairs_in_flight:
             ref = queue.pop(0)
             attempts[ref.pair_id] += 1
-            chain = _submit_pair(ref, spec, config)
+            # Only a forced first attempt replaces an existing archive; a resubmission keeps what landed.
+            chain = _submit_pair(ref, spec, config, overwrite=force and attempts[ref.pair_id] == 1)
             running[chain[-1][1].wrapped_future] = (ref, chain)
         ready, _ = ray.wait(list(running), num_returns=1)
         ref, chain = running.pop(ready[0])
@@ -307,14 +315,17 @@ def reprocess(window: ReprocessWindow = ReprocessWindow(), workdir: str | None =
     logger.info(f"{first}..{last}: {len(refs)} pairs, {len(todo)} to run, {len(skipped)} skipped")
 
     def record(ref, status, value):
-        # Failures are written by the driver, so a pair lost with its worker still gets its error recorded.
-        if status == "failed":
+        # Only the driver writes the catalog (Ray workers may sit on other nodes without the SQLite file);
+        # a pair lost with its worker still gets its error recorded.
+        if status == "done":
+            catalog.mark_done(spec.key(ref), value, value.get("archive_path"))
+        elif status == "failed":
             catalog.mark_failed(spec.key(ref), str(value))
             logger.error(f"{ref.pair_id} failed: {value}")
         for hook in PAIR_DONE_HOOKS:
             hook(ref, status, value)
 
-    outcomes, resubmitted = run_pairs(todo, spec, config, on_done=record)
+    outcomes, resubmitted = run_pairs(todo, spec, config, on_done=record, force=window.force)
     summary = summarise((first, last), refs, skipped, outcomes, time.perf_counter() - t0)
     summary["resubmitted"] = resubmitted
     create_markdown_artifact(summary_markdown(summary), key=ARTIFACT_KEY, description="pairs done, skipped, failed")

@@ -49,6 +49,13 @@ class PairData:
     prior_T_target_source: np.ndarray | None
     gt_T_target_source: np.ndarray | None
 
+    def __setstate__(self, state: dict) -> None:
+        # Ray hands arrays out of its object store read-only (zero-copy); Open3D needs writable ones.
+        for k, v in state.items():
+            if isinstance(v, np.ndarray) and not v.flags.writeable:
+                state[k] = v.copy()
+        self.__dict__.update(state)
+
 
 def _read_json(path: Path) -> dict:
     try:

@@ -172,18 +172,25 @@ def archive_task(
     ndt: StageResult,
     fused: StageResult,
     spec: RunSpec,
+    overwrite: bool = False,
     pair_name: str = "",
 ) -> dict:
-    """Write the pair's MCAP result archive, then mark it done in the catalog; returns the catalog metrics."""
-    from storage.catalog import Catalog
-    from storage.mcap_archive import write_result_archive
+    """Write the pair's MCAP result archive; returns the catalog metrics (the flow's driver writes the catalog).
 
-    catalog = Catalog(spec.catalog_path, lease_s=spec.lease_s)
-    key = spec.key(pair.ref)
-    row = catalog.get(key)
-    if row is not None and row.status == "done":
-        # A rerun of a task whose first run finished (e.g. its node died after the write): write nothing twice.
-        return row.metrics
+    Without `overwrite`, an archive already complete at the pair's path (its run was cut off after the
+    write) is kept and its metrics returned: a pair is never written twice.
+    """
+    from storage.mcap_archive import read_result_archive, write_result_archive
+
+    path = archive_path(spec, pair.ref)
+    if path.is_file() and not overwrite:
+        try:
+            archive = read_result_archive(path)
+            stats = {} if archive.damage else dict(archive.message.get("metrics") or {})
+        except Exception:  # a damaged file is rewritten below (atomically)
+            stats = {}
+        if stats:
+            return {**stats, "archive_path": str(path), "archive_reused": True}
     stages = {"coarse": coarse, "icp": icp, "ndt": ndt, "fused": fused}
     result = RegistrationResult(
         T_target_source=fused.T_target_source,
@@ -200,7 +207,9 @@ def archive_task(
         # As registration.pipeline.register decides: archived for inspection, but the pair failed.
         result.error = f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (need >= {config.min_fitness})"
     stats = pair_metrics(pair, result)
-    path = archive_path(spec, pair.ref)
+    stats["T_target_source"] = se3.as_list(result.T_target_source)
+    if result.error:
+        stats["error"] = result.error
     t0 = time.perf_counter()
     write_result_archive(
         path,
@@ -218,10 +227,5 @@ def archive_task(
         },
     )
     stats["archive_seconds"] = time.perf_counter() - t0
-    stats["T_target_source"] = se3.as_list(result.T_target_source)
-    if result.error:
-        catalog.mark_failed(key, result.error)
-        stats["error"] = result.error
-    else:
-        catalog.mark_done(key, stats, path)
+    stats["archive_path"] = str(path)
     return stats

@@ -1,58 +1,160 @@
-"""`medpnet demo`: the README's main job on embedded defaults."""
+"""`medpnet demo`: the README's main job on embedded defaults: a production day through the nightly flow."""
 
 from __future__ import annotations
 
-import json
+import os
+from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 
 import typer
 
 
+def write_day(
+    inbox: Path, day: date, n_parts: int, n_views: int, seed: int, n_points: int, noise_mm: float = 0.05
+) -> list[str]:
+    """A generated production day in the inbox layout (synth's writer when present); returns the part serials."""
+    try:
+        from registration.synthetic.config import ScannerConfig as _Scanner
+        from registration.synthetic.config import SynthConfig
+        from registration.synthetic.dataset import synth_part
+        from storage.datasets import stamp_base_ns, write_inbox_part
+    except ImportError:  # the synth writer not installed: the same layout from make_part + scan_views below
+        synth_part = None
+    if synth_part is not None:
+        # Seeded by the day too, so each day holds new scans (same bytes would be skipped as done).
+        cfg = SynthConfig(
+            parts=n_parts,
+            views=n_views,
+            seed=seed * 100_000 + day.toordinal() % 100_000,
+            scanner=_Scanner(n_points=n_points, noise_mm=noise_mm),
+        )
+        serials = []
+        for i in range(n_parts):
+            sp = synth_part(cfg, i, base_stamp_ns=stamp_base_ns(day))
+            write_inbox_part(inbox, day, sp, station=cfg.station)
+            serials.append(sp.part_id)
+        return serials
+
+    import json
+
+    import numpy as np
+
+    from registration import se3
+    from registration.synthetic import FAMILIES, ScannerConfig, make_part, scan_views
+    from storage.clouds import atomic_path, write_points
+
+    T_tcp_sensor = se3.make_T(se3.rot_x(180.0), [0.0, 40.0, 120.0])  # hand-eye: scanner 120 mm past the flange
+    serials = []
+    for i in range(n_parts):
+        family = FAMILIES[(seed + i) % len(FAMILIES)]
+        rng = np.random.default_rng([seed, i, day.toordinal()])
+        part = make_part(family, int(rng.integers(1 << 31)))
+        views = scan_views(part, n_views, ScannerConfig(n_points=n_points, noise_mm=noise_mm), rng, min_overlap=0.85)
+        serial = f"{family.split('_')[0][:4].upper()}-{day:%Y%m%d}-{i:03d}"
+        part_dir = inbox / day.isoformat() / serial
+        for k, view in enumerate(views):
+            # The robot reports its TCP pose with its own error (about 0.2 deg and 0.5 mm here).
+            err = se3.make_T(se3.rotation_about_axis(se3.random_unit_vector(rng), 0.2), rng.normal(0, 0.3, 3))
+            T_world_tcp = view.T_world_sensor @ se3.invert(T_tcp_sensor) @ err
+            write_points(part_dir / f"view-{k}.ply", view.points)
+            pose = {
+                "part_serial": serial,
+                "station": "cell-1",
+                "family": family,
+                "view": k,
+                "stamp_ns": int((day.toordinal() * 86400 + 3600 * 8 + 60 * i + k) * 1e9),
+                "T_world_tcp": se3.as_list(T_world_tcp),
+                "T_tcp_sensor": se3.as_list(T_tcp_sensor),
+            }
+            with atomic_path(part_dir / f"view-{k}.pose.json") as tmp:
+                tmp.write_text(json.dumps(pose, indent=1))
+        with atomic_path(part_dir / "truth.json") as tmp:
+            tmp.write_text(json.dumps({"T_world_sensor": [se3.as_list(v.T_world_sensor) for v in views]}))
+        serials.append(serial)
+    return serials
+
+
+def _day_to_process(inbox: Path) -> tuple[date, bool]:
+    """(the day to run, whether it must be generated): the inbox's latest day, else yesterday (the nightly's)."""
+    days = []
+    if inbox.is_dir():
+        for p in inbox.iterdir():
+            try:
+                days.append(date.fromisoformat(p.name))
+            except ValueError:
+                continue
+    if days:
+        return max(days), False
+    return datetime.now(UTC).date() - timedelta(days=1), True
+
+
 def demo(
     workdir: Path = typer.Option(Path("medpnet-demo"), "--workdir", help="Folder for the demo's data and results."),
-    seed: int = typer.Option(0, help="Seed for the generated part and views."),
+    parts: int = typer.Option(3, help="Parts scanned on the generated production day."),
+    views: int = typer.Option(3, help="Views per part (consecutive views make the pairs)."),
+    points: int = typer.Option(20000, help="Points per view."),
+    seed: int = typer.Option(0, help="Seed for the generated parts and scans."),
+    ray_address: str = typer.Option(None, "--ray-address", help="Ray cluster (default: RAY_ADDRESS, else local)."),
+    verbose: bool = typer.Option(False, "--verbose", help="Show Prefect's and Ray's logs."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ):
-    """Generate two views of a part, register them, and print the result against ground truth."""
-    import numpy as np
-    import open3d as o3d
+    """Generate a small production day, run the nightly flow on it (embedded Prefect, local Ray), print the summary.
 
-    from registration import metrics, se3
-    from storage import clouds
+    A second run finds every pair in the catalog and skips it.
+    """
+    if not verbose:
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+        os.environ.setdefault("RAY_DEDUP_LOGS", "1")
+    from rich.console import Console
+    from rich.table import Table
 
-    rng = np.random.default_rng(seed)
-    # A part-like shape from Open3D primitives (the die-cast generator replaces this once it lands).
-    body = o3d.geometry.TriangleMesh.create_box(200.0, 120.0, 60.0)
-    boss = o3d.geometry.TriangleMesh.create_cylinder(25.0, 50.0).translate((60.0, 60.0, 80.0))
-    rib = o3d.geometry.TriangleMesh.create_box(10.0, 120.0, 40.0).translate((150.0, 0.0, 60.0))
-    mesh = body + boss + rib
-    o3d.utility.random.seed(seed)
-    points = np.asarray(mesh.sample_points_uniformly(60000).points)
-    view_a = points[points[:, 0] < 170.0]
-    view_b = points[points[:, 0] > 30.0]
-    T_gt = se3.make_T(se3.random_rotation_per_axis(rng, 10.0), rng.uniform(-20, 20, 3))
-    source = se3.apply(se3.invert(T_gt), view_b)  # source lives in its own frame; T_gt maps it onto view_a
+    from flows import reprocess as rp
+    from flows.runtime import prefect_api, ray_task_runner
+    from medpnet.progress import bar
+    from medpnet.settings import load_settings
+    from storage.catalog import Catalog
 
-    workdir.mkdir(parents=True, exist_ok=True)
-    clouds.write_points(workdir / "source.ply", source)
-    clouds.write_points(workdir / "target.ply", view_a)
+    console = Console()
+    workdir = workdir.resolve()
+    settings = load_settings(os.environ.get("MEDPNET_CONFIG") or None).model_copy(update={"workdir": workdir})
+    inbox = settings.flows.inbox if settings.flows.inbox.is_absolute() else workdir / settings.flows.inbox
+    day, generate = _day_to_process(inbox)
+    if generate:
+        console.print(f"generating {parts} parts x {views} views for {day} into {inbox}")
+        write_day(inbox, day, parts, views, seed, points)
+    n_pairs = len(rp.discover_pairs(inbox, day, day))
+    console.print(f"nightly flow on {day}: {n_pairs} pairs (embedded Prefect API, Ray)")
 
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(clouds.read_points(workdir / "source.ply")))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(clouds.read_points(workdir / "target.ply")))
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=6.0, max_nn=30))
-    T = np.eye(4)
-    for dist in (40.0, 10.0, 2.0):
-        T = o3d.pipelines.registration.registration_icp(
-            src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane()
-        ).transformation
-    result = {
-        "T_target_source": se3.as_list(T),
-        "rotation_error_deg": metrics.rotation_error_deg(T, T_gt),
-        "translation_error_mm": metrics.translation_error_mm(T, T_gt),
-        "gt_point_rmse_mm": metrics.gt_point_rmse_mm(source, T, T_gt),
-    }
-    (workdir / "result.json").write_text(json.dumps(result, indent=2))
-    typer.echo(json.dumps({k: v for k, v in result.items() if k != "T_target_source"}, indent=2))
-    typer.echo(f"wrote {workdir / 'result.json'}")
+    runner = ray_task_runner(settings.flows, address=ray_address)
+    runner.init_kwargs["log_to_driver"] = verbose
+    with prefect_api(settings.flows, database=workdir / ".prefect" / "prefect.db"), bar("pairs", n_pairs, quiet) as adv:
+        rp.PAIR_DONE_HOOKS.append(lambda *_: adv(1))
+        try:
+            flow = rp.reprocess.with_options(task_runner=runner)
+            summary = flow(window=rp.ReprocessWindow(date_from=day), workdir=str(workdir))
+        finally:
+            rp.PAIR_DONE_HOOKS.clear()
+
+    storage = settings.storage.resolved(workdir)
+    rows = Catalog(storage.catalog_path).query(date_from=day, date_to=day)
+    table = Table(title=f"medpnet nightly {day}: {summary['done']} done, {summary['skipped']} skipped, "
+                  f"{summary['failed']} failed, {summary['wall_seconds']:.1f} s")  # fmt: skip
+    for col in ("pair", "status", "rot err (deg)", "trans err (mm)", "GT RMSE (mm)", "residual (mm)", "s"):
+        table.add_column(col, justify="left" if col in ("pair", "status") else "right")
+    for r in rows:
+        m = r.metrics or {}
+        fmt = lambda k, d=4, m=m: "-" if m.get(k) is None else f"{m[k]:.{d}f}"  # noqa: E731
+        status = r.status if r.pair_id not in summary["skipped_reasons"] else f"{r.status} (skipped)"
+        table.add_row(
+            r.pair_id, status, fmt("rotation_error_deg"), fmt("translation_error_mm"),
+            fmt("gt_point_rmse_mm"), fmt("rmse_mm"), fmt("seconds", 2),
+        )  # fmt: skip
+    console.print(table)
+    for pair_id, error in summary["failures"].items():
+        console.print(f"[red]failed[/red] {pair_id}: {error}")
+    console.print(f"catalog: {storage.catalog_path}\narchives: {storage.archive_root / 'results' / day.isoformat()}")
+    if summary["failed"]:
+        raise typer.Exit(1)
 
 
 def register(app: typer.Typer) -> None:
