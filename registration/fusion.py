@@ -75,6 +75,7 @@ class FusionConfig(Config):
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
     trunc_spacing: float = Field(1.5, gt=0, description="residual truncation, in target point spacings")
     trunc_min_mm: float = Field(0.3, gt=0, description="residual truncation, at least this (mm)")
+    plausible_ratio: float = Field(0.95, ge=0, le=1, description="inlier fraction vs the best's to shape the set")
     alpha_iterations: int = Field(4, ge=0, description="self-updating weight steps (the step halves each time)")
     alpha_step: float = Field(0.125, gt=0, le=0.5, description="first weight step")
     # Off by default: on sparse scans the residual's own minimum sits off the truth by more than the channels do
@@ -231,8 +232,9 @@ def make_triple(
     config = config or FusionConfig()
     surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
     check = sample_points(source, config.n_check_points, config.seed)
-    s_icp = surface.score(se3.apply(icp.T_target_source, check))
-    s_ndt = surface.score(se3.apply(ndt.T_target_source, check))
+    valid = {k: st.T_target_source for k, st in (("icp", icp), ("ndt", ndt)) if se3.is_rigid(st.T_target_source, 1e-4)}
+    scores, _ = surface.common_scores(check, valid) if valid else ({}, None)
+    s_icp, s_ndt = scores.get("icp", float("inf")), scores.get("ndt", float("inf"))
     source = np.asarray(source, dtype=np.float64)
     c = source.mean(axis=0)
     return FusionTriple(
@@ -446,6 +448,7 @@ class ResidualSurface:
         _, d2 = self._knn(probe, 2)
         self.spacing_mm = float(np.median(np.sqrt(d2[:, -1]))) if len(target) > 1 else 1.0
         self.trunc_mm = max(config.trunc_spacing * self.spacing_mm, config.trunc_min_mm)
+        self.plausible_ratio = config.plausible_ratio
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
@@ -471,11 +474,32 @@ class ResidualSurface:
         r = np.einsum("ij,ij->i", q - y, n)
         return r, np.sqrt(d2[:, 0]), y, n
 
+    def _truncated(self, r: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.where(d <= self.trunc_mm, np.minimum(np.abs(r), self.trunc_mm), self.trunc_mm)
+
     def score(self, q: np.ndarray) -> float:
         """Truncated RMSE (mm): points off the surface (no overlap, outliers) count as the truncation distance."""
         r, d, _, _ = self.residuals(q)
-        e = np.where(d <= self.trunc_mm, np.minimum(np.abs(r), self.trunc_mm), self.trunc_mm)
-        return float(np.sqrt(np.mean(e**2)))
+        return float(np.sqrt(np.mean(self._truncated(r, d) ** 2)))
+
+    def common_scores(self, points: np.ndarray, transforms: dict[str, np.ndarray]) -> tuple[dict, np.ndarray | None]:
+        """Scores of each transform over the points that are inliers under all plausible ones, and that mask.
+
+        A fixed point set makes candidates comparable: over each one's own overlap, a transform that slides the
+        source along the part to cover more of the target (or less) would win by the change of overlap alone.
+        Plausible: an inlier fraction of at least config.plausible_ratio x the best one's. Falls back to every point
+        (mask None) when the common set is under a tenth of them.
+        """
+        res = {k: self.residuals(se3.apply(T, points))[:2] for k, T in transforms.items()}
+        inl = {k: d <= self.trunc_mm for k, (_, d) in res.items()}
+        # Only plausible transforms shape the set: a diverged channel's few inliers would shrink it to nothing.
+        top = max(m.mean() for m in inl.values())
+        mask = np.logical_and.reduce([m for m in inl.values() if m.mean() >= self.plausible_ratio * top])
+        if mask.sum() < max(20, 0.1 * len(points)):
+            mask = None
+        sel = slice(None) if mask is None else mask
+        scores = {k: float(np.sqrt(np.mean(self._truncated(r[sel], d[sel]) ** 2))) for k, (r, d) in res.items()}
+        return scores, mask
 
     def inlier_stats(self, q: np.ndarray) -> tuple[float, float]:
         """(rmse_mm, fitness) over points within the truncation distance."""
@@ -519,7 +543,6 @@ def epsilon_filter(
     candidates: dict[str, np.ndarray],
     config: FusionConfig | None = None,
     guard: tuple[str, ...] = ("icp", "ndt"),
-    check_scores: dict[str, float] | None = None,
     channels: tuple[np.ndarray, np.ndarray] | None = None,
     alphas: dict[str, float] | None = None,
 ) -> tuple[np.ndarray, dict]:
@@ -530,15 +553,19 @@ def epsilon_filter(
     +-step with the step halving each iteration, keeping whichever scores the lowest truncated residual RMSE on
     a source sample. Optional free corrections follow (config.max_iterations point-to-plane Gauss-Newton steps,
     config.pattern_rounds of +-steps on the six SE(3) axes, each applied as T <- exp(epsilon) T). A final check
-    on a larger sample returns the best of the result, the start and the `guard` candidates (already scored
-    there: `check_scores`), so the result is never worse by residual than any guarded candidate (the channels).
+    on a larger sample returns the best of the result, the start and the `guard` candidates, so the result is never
+    worse by residual than any guarded candidate (the channels). Candidates are compared over the source points
+    that are inliers under all of them (`ResidualSurface.common_scores`).
     """
     config = config or FusionConfig()
+    candidates = {k: T for k, T in candidates.items() if se3.is_rigid(T, 1e-4)}
+    if not candidates:
+        raise ValueError("epsilon_filter: no candidate is a finite rigid transform")
     eval_pts = sample_points(source, config.n_eval_points, config.seed + 1)
     check_pts = sample_points(source, config.n_check_points, config.seed)
-    scores = {name: surface.score(se3.apply(T, eval_pts)) for name, T in candidates.items() if se3.is_rigid(T, 1e-4)}
-    if not scores:
-        raise ValueError("epsilon_filter: no candidate is a finite rigid transform")
+    scores, mask = surface.common_scores(eval_pts, candidates)
+    if mask is not None:
+        eval_pts = eval_pts[mask]
     start = min(scores, key=scores.get)
     T, best = candidates[start], scores[start]
     history = [best]
@@ -595,12 +622,7 @@ def epsilon_filter(
             steps = steps / 2
     # The never-worse check: the refined transform against the start and the guarded candidates (the channels).
     finals = {"epsilon": T, start: candidates[start], **{g: candidates[g] for g in guard if g in candidates}}
-    known = dict(check_scores or {})
-    final_scores = {
-        k: known[k] if k in known else surface.score(se3.apply(v, check_pts))
-        for k, v in finals.items()
-        if se3.is_rigid(v, 1e-4)
-    }
+    final_scores, check_mask = surface.common_scores(check_pts, finals)
     pick = min(final_scores, key=final_scores.get)
     T_pick = finals[pick]
     T_pick = se3.make_T(se3.project_to_so3(T_pick[:3, :3]), T_pick[:3, 3])
@@ -610,6 +632,7 @@ def epsilon_filter(
         "start": start,
         "picked": pick,
         "scores_mm": {k: float(v) for k, v in final_scores.items()},
+        "check_points": int(len(check_pts) if check_mask is None else check_mask.sum()),
         "candidate_scores_mm": {k: float(v) for k, v in scores.items()},
         "history_mm": [float(h) for h in history],
         "evaluations": evaluations,
@@ -641,7 +664,7 @@ def fuse_transforms(
     valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4)}
     if not valid:
         return StageResult("fused", np.eye(4), message="fusion: neither channel returned a finite rigid transform")
-    ch_scores = {k: surface.score(se3.apply(T, check)) for k, T in valid.items()}
+    ch_scores, _ = surface.common_scores(check, valid)
     if len(valid) == 1:
         alpha = 1.0 if "ndt" in valid else 0.0
     elif config.use_model:
@@ -665,9 +688,7 @@ def fuse_transforms(
         blend = next(iter(valid.values()))
         candidates, on_geodesic, pair = dict(valid), None, None
     if config.epsilon_filter:
-        T, info = epsilon_filter(
-            source, surface, candidates, config, check_scores=ch_scores, channels=pair, alphas=on_geodesic
-        )
+        T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))

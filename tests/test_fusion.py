@@ -145,9 +145,14 @@ def test_epsilon_filter_never_worse_than_better_channel(views, seed):
     ndt = _stage("ndt", _perturb(T_gt, rng, 0.05 * (seed + 1), 0.5))
     config = FusionConfig(use_model=False, n_check_points=len(source))  # the check covers every source point
     fused = fuse_transforms(source, target, icp, ndt, config)
+    flt = fused.extra["filter"]
+    assert flt["scores_mm"][flt["picked"]] <= min(flt["scores_mm"]["icp"], flt["scores_mm"]["ndt"])
+    # Recomputed independently over every source point, on the points all three fit.
     surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
     pts = sample_points(source, config.n_check_points, config.seed)
-    score = {k: surface.score(se3.apply(s.T_target_source, pts)) for k, s in (("icp", icp), ("ndt", ndt), ("f", fused))}
+    score, _ = surface.common_scores(
+        pts, {"icp": icp.T_target_source, "ndt": ndt.T_target_source, "f": fused.T_target_source}
+    )
     assert score["f"] <= min(score["icp"], score["ndt"]) + 1e-12
     # On the geodesic between the channels, it is never worse than the worse one against the truth either.
     err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("icp", icp), ("ndt", ndt))}
