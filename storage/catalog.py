@@ -54,6 +54,9 @@ PRAGMA user_version = 1;
 """
 
 
+_INHERITED: list[sqlite3.Connection] = []
+
+
 class CatalogError(RuntimeError):
     """A catalog that cannot be opened or a call that names a pair the catalog does not hold."""
 
@@ -179,6 +182,10 @@ class Catalog:
         conn = getattr(self._local, "conn", None)
         if conn is not None and self._local.pid == os.getpid():
             return conn
+        if conn is not None:
+            # Inherited across fork: SQLite forbids using it in the child, and closing it here could
+            # disturb the parent's locks, so it is kept open and unused.
+            _INHERITED.append(conn)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             # isolation_level=None: we issue BEGIN IMMEDIATE / COMMIT ourselves.

@@ -78,6 +78,23 @@ def test_pickles_as_path_only(tmp_path):
     assert clone.get(_key(7)).status == "running"
 
 
+def _claim_in_child(cat: Catalog, out) -> None:
+    out.put(cat.claim(_key(9), "p9"))
+
+
+def test_forked_child_opens_its_own_connection(tmp_path):
+    cat = Catalog(tmp_path / "c.sqlite")
+    assert cat.claim(_key(8), "p8")  # the parent's connection is open when it forks
+    ctx = mp.get_context("fork")
+    out = ctx.Queue()
+    p = ctx.Process(target=_claim_in_child, args=(cat, out))
+    p.start()
+    assert out.get(timeout=30) is True
+    p.join()
+    assert p.exitcode == 0
+    assert cat.get(_key(9)).status == "running" and cat.get(_key(8)).status == "running"
+
+
 def test_bad_file_is_named(tmp_path):
     bad = tmp_path / "not-a-db.sqlite"
     bad.write_bytes(b"this is not sqlite" * 100)
