@@ -779,11 +779,46 @@ def plot_ablation(med: BenchFile, path: Path) -> bool:
     return True
 
 
+def plot_attention(coarse: BenchFile, path: Path) -> bool:
+    """Attention (and whole-network) cost vs points from coarse.json's "attention" records, log-log."""
+    entries = [e for e in (coarse.data or {}).get("attention") or [] if isinstance(e, dict)]
+    if not entries:
+        return False
+    name_key = next((k for k in ("attention", "variant", "method", "name", "kind") if k in entries[0]), None)
+    part_key = next((k for k in ("part", "scope", "what", "module") if k in entries[0]), None)
+    n_key = next((k for k in ("n_points", "points", "n") if k in entries[0]), None)
+    if name_key is None or n_key is None:
+        return False
+    y_keys = [k for k in ("seconds", "peak_mb") if any(_num(e.get(k)) for e in entries)]
+    if not y_keys:
+        return False
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(y_keys), figsize=(5.5 * len(y_keys), 4.4), layout="constrained", squeeze=False)
+    for ax, key in zip(axes[0], y_keys, strict=True):
+        for label, es in group(entries, name_key, *([part_key] if part_key else [])).items():
+            pts = sorted((_num(e.get(n_key)), _num(e.get(key))) for e in es if _num(e.get(n_key)) and _num(e.get(key)))
+            if pts:
+                ax.plot(*zip(*pts, strict=True), marker="o", label=" / ".join(str(v) for v in label))
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("points per cloud")
+        ax.set_ylabel({"seconds": "time (s)", "peak_mb": "peak memory (MB)"}[key])
+        ax.grid(True, which="both", alpha=0.3)
+        _legend(ax, fontsize=7)
+    fig.suptitle("Efficient vs dot-product attention: cost vs number of points")
+    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    _footer(fig, "Measured: the coarse bench's attention records", coarse)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
 PLOTS: tuple[tuple[str, str, str, Callable[[BenchFile, Path], bool]], ...] = (
     ("error_vs_initial_pose.png", "fine", "Error vs initial rotation and translation", plot_initial_pose),
     ("error_vs_noise.png", "fine", "Error vs noise", plot_noise),
     ("scale.png", "fine", "Time and memory vs number of points (log-log)", plot_scale),
     ("fused_vs_channels.png", "medpnet", "Fused vs channel errors per pair", plot_ablation),
+    ("attention_cost.png", "coarse", "Attention cost vs number of points (log-log)", plot_attention),
 )
 
 

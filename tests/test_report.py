@@ -70,8 +70,14 @@ def _coarse() -> dict:
         for m, v in (("efficient_dcp", 2.5), ("dcp_v2", 3.0), ("fpfh_ransac", 9.0))
     ]
     attention = [
-        {"attention": "efficient", "n_points": 4096, "peak_mb": 30.0},
-        {"attention": "dot", "n_points": 4096, "peak_mb": 300.0},
+        {
+            "attention": kind,
+            "n_points": n,
+            "seconds": n * k / 1e4,
+            "peak_mb": (n / 1024) ** (1 if kind == "efficient" else 2),
+        }
+        for kind, k in (("efficient", 1.0), ("dot", 2.0))
+        for n in (1024, 2048, 4096)
     ]
     return {
         "rows": rows,
@@ -134,7 +140,14 @@ def test_report_has_the_paper_tables_next_to_the_measured_rows(built):
 
 def test_report_plots_are_real_pictures(built):
     out, paths = built
-    for name in ("error_vs_initial_pose.png", "error_vs_noise.png", "scale.png", "fused_vs_channels.png"):
+    names = (
+        "error_vs_initial_pose.png",
+        "error_vs_noise.png",
+        "scale.png",
+        "fused_vs_channels.png",
+        "attention_cost.png",
+    )
+    for name in names:
         img = matplotlib.image.imread(paths[name])[..., :3]
         assert img.shape[0] > 300 and img.shape[1] > 500
         assert (np.abs(img - 1.0) > 0.1).any(axis=2).mean() > 0.02  # something drawn on the white page
