@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import json
+import mimetypes
 import os
 import subprocess
 import time
@@ -317,7 +318,10 @@ class _Out:
             data, media_type = _json_bytes(data), media_type or "application/json"
         elif isinstance(data, str):
             data, media_type = data.encode(), media_type or "text/plain"
-        self._w.add_attachment(log_time_ns, log_time_ns, name, media_type or "application/octet-stream", bytes(data))
+        media_type = (
+            media_type or mimetypes.guess_type(name)[0] or "application/octet-stream"
+        )  # image/png for a preview
+        self._w.add_attachment(log_time_ns, log_time_ns, name, media_type, bytes(data))
 
     def flush(self) -> None:
         """Close the chunk in progress, so a file cut later still holds everything written so far."""

@@ -107,6 +107,9 @@ def test_result_archive_round_trip(tmp_path, clouds):
     assert metadata["medpnet"]["code_version"] and metadata["medpnet"]["kind"] == "result_archive"
     assert json.loads(attachments["calibration.json"]) == {"T_tcp_sensor": se3.as_list(np.eye(4))}
     assert attachments["note.txt"] == b"hello"
+    with open(path, "rb") as f:
+        media = {a.name: a.media_type for a in make_reader(f).get_summary().attachment_indexes}
+    assert media == {"calibration.json": "application/json", "note.txt": "text/plain"}
     assert full.damage is None
 
 
