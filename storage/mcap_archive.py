@@ -268,13 +268,19 @@ class _Out:
 
     def __enter__(self) -> _Out:
         tmp = self._atomic.__enter__()
-        tmp.chmod(0o644)  # mkstemp makes it private; archives are read by other users and workers
-        self._file = open(tmp, "wb")
-        # Data-section CRC too: metadata and attachments sit outside the chunks, which carry their own CRCs.
-        self._w = McapWriter(
-            self._file, chunk_size=self._chunk_size, compression=self._compression, enable_data_crcs=True
-        )
-        self._w.start(profile=self._profile, library=f"medpnet {code_version()['code_version']}")
+        try:
+            tmp.chmod(0o644)  # mkstemp makes it private; archives are read by other users and workers
+            self._file = open(tmp, "wb")
+            # Data-section CRC too: metadata and attachments sit outside the chunks, which carry their own CRCs.
+            self._w = McapWriter(
+                self._file, chunk_size=self._chunk_size, compression=self._compression, enable_data_crcs=True
+            )
+            self._w.start(profile=self._profile, library=f"medpnet {code_version()['code_version']}")
+        except BaseException as e:
+            if hasattr(self, "_file"):
+                self._file.close()
+            self._atomic.__exit__(type(e), e, e.__traceback__)
+            raise
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
@@ -318,9 +324,8 @@ class _Out:
             data, media_type = _json_bytes(data), media_type or "application/json"
         elif isinstance(data, str):
             data, media_type = data.encode(), media_type or "text/plain"
-        media_type = (
-            media_type or mimetypes.guess_type(name)[0] or "application/octet-stream"
-        )  # image/png for a preview
+        # From the name otherwise: a preview.png shows as an image in Foxglove's attachment list.
+        media_type = media_type or mimetypes.guess_type(name)[0] or "application/octet-stream"
         self._w.add_attachment(log_time_ns, log_time_ns, name, media_type, bytes(data))
 
     def flush(self) -> None:
