@@ -6,6 +6,7 @@ Every file and key is optional: what is missing reads "not measured", never a cr
 
 from __future__ import annotations
 
+import base64
 import html
 import json
 import math
@@ -279,7 +280,9 @@ class Doc:
             out.append("")
         return "\n".join(out)
 
-    def html(self, title: str) -> str:
+    def html(self, title: str, base: Path | None = None) -> str:
+        """A self-contained page: with `base`, images are embedded as data URIs (one file to mail around)."""
+
         def inline(s: str) -> str:
             s = html.escape(s)
             s = re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", s)
@@ -307,7 +310,10 @@ class Doc:
                     out.append(f"<tr{cls}>" + "".join(f"<td>{inline(str(c))}</td>" for c in row) + "</tr>")
                 out.append("</table>")
             elif b[0] == "img":
-                out.append(f'<p><img src="{html.escape(b[1])}" alt="{html.escape(b[2])}"></p>')
+                src = html.escape(b[1])
+                if base is not None and (base / b[1]).is_file():
+                    src = "data:image/png;base64," + base64.b64encode((base / b[1]).read_bytes()).decode()
+                out.append(f'<p><img src="{src}" alt="{html.escape(b[2])}"></p>')
         out.append("</body></html>")
         return "\n".join(out)
 
@@ -894,7 +900,7 @@ def build_report(
     with atomic_path(md) as tmp:
         tmp.write_text(doc.markdown())
     with atomic_path(page) as tmp:
-        tmp.write_text(doc.html("medpnet benchmark report"))
+        tmp.write_text(doc.html("medpnet benchmark report", base=out_dir))
     paths = {"report.md": md, "report.html": page, **written}
     for path in paths.values():
         path.chmod(0o644)  # atomic_path's temp files are private (mkstemp); a report is for everyone to read

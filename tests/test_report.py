@@ -154,8 +154,9 @@ def test_report_plots_are_real_pictures(built):
         assert f"figures/{name}" in (out / "report.md").read_text()
     page = (out / "report.html").read_text()
     assert page.count("<table>") >= 4
-    for src in re.findall(r'<img src="([^"]+)"', page):
-        assert (out / src).is_file()
+    # Self-contained: every figure embedded as a PNG data URI.
+    srcs = re.findall(r'<img src="([^"]+)"', page)
+    assert len(srcs) == len(names) and all(src.startswith("data:image/png;base64,iVBOR") for src in srcs)
 
 
 def test_report_from_an_empty_folder_says_not_measured(tmp_path):
