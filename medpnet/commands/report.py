@@ -44,7 +44,10 @@ def _load_result(path: Path):
 
 def preview(
     inputs: list[Path] = typer.Argument(
-        ..., help="RESULT.mcap (a result archive holds everything), or SOURCE TARGET RESULT.json.", show_default=False
+        ...,
+        metavar="RESULT.mcap | SOURCE TARGET RESULT.json",
+        help="A result archive (it holds everything), or the two scans and the result JSON.",
+        show_default=False,
     ),
     out: Path = typer.Option(None, "--out", help="Where to write the PNG; default: next to the archive or result."),
     width: int = typer.Option(480, help="Width of each of the three panels (px)."),
