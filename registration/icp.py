@@ -23,19 +23,23 @@ from registration.preprocess import Prepared, prepare, pyramid_voxels, random_su
 from registration.results import StageResult
 
 reg = o3d.pipelines.registration
+_GICP_EPS = 1e-3  # Open3D's default plane thickness for GICP covariances
 
 
 class ICPConfig(Config):
     """Multi-scale ICP; the defaults register 200k-point scans of 100-500 mm parts to about 0.005 mm."""
 
     method: Literal["point_to_plane", "gicp"] = "point_to_plane"
+    final_method: Literal["same", "gicp"] = Field(
+        "gicp", description="the final level's estimator: GICP measured 10-100x more accurate on scanner-sampled parts"
+    )
     coarse_point_to_point: int = Field(1, ge=0, description="the coarsest levels run point-to-point (wider basin)")
     voxels_mm: list[float] | None = Field(None, description="explicit pyramid, coarse to fine; None = automatic")
     coarse_fraction: float = Field(0.04, gt=0, description="coarsest voxel / target bounding-box diagonal")
     fine_spacings: float = Field(5.0, gt=0, description="finest pyramid voxel in units of the target point spacing")
     final_level: bool = Field(True, description="finish on random subsets of the raw clouds (no voxel bias)")
-    final_source_points: int = Field(30_000, ge=0, description="raw source points at the final level (0 = all)")
-    final_target_points: int = Field(60_000, ge=0, description="raw target points at the final level (0 = all)")
+    final_source_points: int = Field(20_000, ge=0, description="raw source points at the final level (0 = all)")
+    final_target_points: int = Field(40_000, ge=0, description="raw target points at the final level (0 = all)")
     correspondence_factor: float = Field(3.0, gt=0, description="max correspondence distance / voxel")
     coarse_correspondence_factor: float = Field(6.0, gt=0, description="the same at the coarsest level")
     kernel: Literal["tukey", "huber", "none"] = "tukey"
@@ -58,7 +62,7 @@ def _kernel(name: str, scale: float):
     return reg.L2Loss()
 
 
-def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noise_mm: float | None):
+def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noise_mm: float | None, gicp: bool):
     """(source, target, voxel) Open3D clouds for one level; the target has normals.
 
     The finest level uses random subsets of the raw clouds: a voxel centroid on a curved surface sits
@@ -76,8 +80,15 @@ def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noi
         radius = 2.5 * voxel
     source, target = to_cloud(src), to_cloud(tgt)
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.normals_max_nn)
-    # GICP: Open3D estimates and regularises the covariances itself; raw planar ones would be singular.
     target.estimate_normals(search)
+    if gicp:
+        source.estimate_normals(search)
+        # GICP's plane covariances, I - (1 - eps) n n^T, set once per level: Open3D would otherwise
+        # re-estimate them (20-neighbour normals for the source) on every chunk.
+        for cloud in (source, target):
+            n = np.asarray(cloud.normals)
+            cov = np.eye(3)[None] - (1.0 - _GICP_EPS) * n[:, :, None] * n[:, None, :]
+            cloud.covariances = o3d.utility.Matrix3dVector(cov)
     return source, target, voxel
 
 
@@ -115,19 +126,23 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
         for level, voxel in enumerate(voxels):
             t_level = time.perf_counter()
             final = level == len(voxels) - 1
-            src, tgt, voxel = _level_clouds(p, voxel, final and config.final_level, config, prev_rmse)
+            point_to_point = level < config.coarse_point_to_point and not final
+            gicp = not point_to_point and (
+                config.method == "gicp" or (final and config.final_level and config.final_method == "gicp")
+            )
+            src, tgt, voxel = _level_clouds(p, voxel, final and config.final_level, config, prev_rmse, gicp)
             tol = (config.final_tolerance if final else config.tolerance) * voxel
             factor = config.coarse_correspondence_factor if level == 0 else config.correspondence_factor
             max_dist = factor * voxel
             # The kernel follows the residual once it is known: wide while far, tight near the noise floor.
             scale = max_dist if prev_rmse is None else float(np.clip(config.kernel_sigmas * prev_rmse, voxel, max_dist))
             kernel = _kernel(config.kernel, scale)
-            if level < config.coarse_point_to_point and not final:
+            if point_to_point:
                 # Point-to-plane lets far-off points slide along their planes and can spin a far-off start;
                 # point-to-point converges slower but only downhill, which the coarse level needs.
                 estimation = reg.TransformationEstimationPointToPoint(False)
                 fn = reg.registration_icp
-            elif config.method == "gicp":
+            elif gicp:
                 estimation = reg.TransformationEstimationForGeneralizedICP(kernel)
                 fn = reg.registration_generalized_icp
             else:

@@ -39,6 +39,7 @@ class NDTConfig(Config):
     min_points_per_cell: int = Field(6, ge=4)
     eigen_ratio: float = Field(0.01, gt=0, le=1, description="finest level: smallest covariance eigenvalue / largest")
     coarse_eigen_ratio: float = Field(0.3, gt=0, le=1, description="the same at the coarsest level (wide basin)")
+    in_plane_inflation: float = Field(10.0, ge=1, description="finest level: in-plane variances x this (1 = classic)")
     d2: float = Field(0.5, gt=0, description="width of the score Gaussian (Magnusson's d2, unit-free here)")
     max_iterations: int = Field(40, ge=1, description="per level")
     tolerance: float = Field(0.01, gt=0, description="a level has converged when a step moves points < this x cell")
@@ -62,7 +63,7 @@ def resolutions(extent_mm: float, spacing_mm: float, config: NDTConfig) -> list[
 class CellGrid:
     """Gaussians of one resolution: sorted cell keys, means, inverse covariances, smallest-eigenvector normals."""
 
-    def __init__(self, resolution: float, keys, count, s1, s2, min_points: int, eigen_ratio: float):
+    def __init__(self, resolution, keys, count, s1, s2, min_points: int, eigen_ratio: float, inflation: float = 1.0):
         self.resolution = resolution
         ok = count >= min_points
         keys, count, s1, s2 = keys[ok], count[ok], s1[ok], s2[ok]
@@ -72,6 +73,8 @@ class CellGrid:
         w, v = np.linalg.eigh(cov)
         # Clamp flat directions (Magnusson): a planar cell keeps a finite thickness.
         w = np.maximum(w, np.maximum(w[:, 2:3] * eigen_ratio, 1e-12))
+        # In-plane pull depends on how each view happened to sample the cell, not on the pose: damp it.
+        w[:, 1:] *= inflation
         self.keys = keys
         self.mean = mean
         self.inv_cov = np.einsum("nij,nj,nkj->nik", v, 1.0 / w, v)
@@ -127,6 +130,7 @@ def build_grids(target: np.ndarray, res: list[float], config: NDTConfig) -> list
     grids = []
     for level, r in enumerate(res):
         ratio = _eigen_ratio(level, len(res), config)
+        inflation = config.in_plane_inflation if level == len(res) - 1 else 1.0
         shift = np.log2(r / finest)
         if abs(shift - round(shift)) < 1e-6:
             idx = base_idx >> int(round(shift))  # floor division by 2^k, exact for the offset-free indices
@@ -136,9 +140,11 @@ def build_grids(target: np.ndarray, res: list[float], config: NDTConfig) -> list
             c = np.bincount(j, weights=count, minlength=m)
             t1 = np.stack([np.bincount(j, weights=s1[:, a], minlength=m) for a in range(3)], axis=1)
             t2 = np.stack([np.bincount(j, weights=s2[:, a, b], minlength=m) for a in range(3) for b in range(3)], 1)
-            grids.append(CellGrid(r, u, c, t1, t2.reshape(m, 3, 3), config.min_points_per_cell, ratio))
+            grids.append(CellGrid(r, u, c, t1, t2.reshape(m, 3, 3), config.min_points_per_cell, ratio, inflation))
         else:
-            cfg = config.model_copy(update={"eigen_ratio": ratio, "coarse_eigen_ratio": ratio})
+            cfg = config.model_copy(
+                update={"eigen_ratio": ratio, "coarse_eigen_ratio": ratio, "in_plane_inflation": inflation}
+            )
             grids.extend(build_grids(target, [r], cfg))
     return grids
 

@@ -49,7 +49,7 @@ def test_noise_and_stray_returns_do_not_break_it():
 
 def test_coarse_cells_are_exact_sums_of_fine_cells():
     pts = np.random.default_rng(1).uniform(0, 40, size=(5000, 3))
-    cfg = NDTConfig(min_points_per_cell=4, eigen_ratio=1e-6, coarse_eigen_ratio=1e-6)
+    cfg = NDTConfig(min_points_per_cell=4, eigen_ratio=1e-6, coarse_eigen_ratio=1e-6, in_plane_inflation=1.0)
     summed = build_grids(pts, [16.0, 8.0, 4.0], cfg)[0]
     direct = build_grids(pts, [16.0], cfg)[0]
     np.testing.assert_array_equal(summed.keys, direct.keys)
