@@ -1,0 +1,215 @@
+"""`medpnet bench coarse`: table 1 (Efficient DCP vs DCP-v2 vs FPFH+RANSAC vs FGR vs the coarse stage) and the
+attention cost (time and peak memory of the attention alone and of the whole network, efficient vs dot).
+
+Pairs come from the test split of `registration.synthetic.make_pair` (seeds never used in training or validation).
+Conditions: `table1` (each Euler angle U[0, 60 deg], translation U[-150, 150] mm, scale 0.95-1.05, noise) and
+`uniform_so3` (any rotation), where the coarse stage's fallback and verification must catch the network.
+Peak memory is the resident-set growth during the call, sampled every millisecond, with glibc told to return
+every large block to the OS (so freed tensors do not hide later peaks).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from registration import metrics
+from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
+from registration.coarse.attention import ATTENTIONS
+from registration.coarse.model import load_coarse_model, shipped_weights_path
+from registration.coarse.train import SPLIT_SEEDS
+
+TEST_SEED = SPLIT_SEEDS["test"]
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
+def _limit_malloc_caching() -> None:
+    try:  # M_MMAP_THRESHOLD = -3: blocks above 64 KiB come from mmap and go back to the OS when freed
+        ctypes.CDLL("libc.so.6").mallopt(-3, 64 * 1024)
+    except OSError:
+        pass
+
+
+def measure(fn, repeats: int = 2) -> tuple[float, float]:
+    """(best seconds, peak RSS growth in MiB) of fn()."""
+    best, peak = float("inf"), 0
+    for _ in range(repeats):
+        gc.collect()
+        base = _rss_bytes()
+        top = [base]
+        stop = threading.Event()
+
+        def sample(stop=stop, top=top) -> None:
+            while not stop.is_set():
+                top[0] = max(top[0], _rss_bytes())
+                time.sleep(0.001)
+
+        th = threading.Thread(target=sample, daemon=True)
+        th.start()
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+        stop.set()
+        th.join()
+        top[0] = max(top[0], _rss_bytes())
+        peak = max(peak, top[0] - base)
+    return best, peak / 2**20
+
+
+def attention_costs(sizes, quick: bool, net_cfg: NetConfig) -> list[dict]:
+    """Attention alone (paper width 512 and the shipped width) and the whole network, efficient vs dot."""
+    rows = []
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for width, heads in sorted({(512, 4), (net_cfg.emb_dims, net_cfg.heads)}, reverse=True):
+            for n in sizes:
+                for kind, kernel in ATTENTIONS.items():
+                    q, k, v = (torch.randn(1, heads, n, width // heads) for _ in range(3))
+                    s, mem = measure(lambda kernel=kernel, q=q, k=k, v=v: kernel(q, k, v))
+                    rows.append({"what": "attention", "kind": kind, "points": n, "width": width, "heads": heads,
+                                 "seconds": s, "peak_mib": mem})  # fmt: skip
+        for n in sizes if not quick else sizes[:1] + sizes[-1:]:
+            for kind in ATTENTIONS:
+                net = EfficientDCP(net_cfg.model_copy(update={"attention": kind})).eval()
+                src, tgt = torch.randn(1, 3, n), torch.randn(1, 3, n)
+                s, mem = measure(lambda net=net, src=src, tgt=tgt: net(src, tgt), repeats=1 if quick else 2)
+                rows.append({"what": "network", "kind": kind, "points": n, "width": net_cfg.emb_dims,
+                             "heads": net_cfg.heads, "seconds": s, "peak_mib": mem})  # fmt: skip
+    return rows
+
+
+def _pairs(n: int, rotation: str, points: int, offset: int):
+    from registration.synthetic import make_pair
+
+    return [
+        make_pair(TEST_SEED + offset + i, n_points=points, noise_mm=0.1, rotation=rotation, scale_range=(0.95, 1.05))
+        for i in range(n)
+    ]
+
+
+def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list) -> dict:
+    T_gt = [p.T_target_source for p in pairs]
+    rot = [metrics.rotation_error_deg(a, b) for a, b in zip(T_est, T_gt, strict=True)]
+    return {
+        "method": method,
+        "condition": condition,
+        **metrics.euler_table_metrics(T_est, T_gt),
+        "seconds": float(np.mean(seconds)),
+        "pairs": len(pairs),
+        "median_rot_err_deg": float(np.median(rot)),
+        "within_10deg": float(np.mean(np.array(rot) < 10.0)),
+    }
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def table_rows(condition: str, pairs: list, models: dict, methods: list[str], progress=None) -> list[dict]:
+    """One row per method on these pairs."""
+    rows = []
+    for method in methods:
+        Ts, secs = [], []
+        for p in pairs:
+            if method in models:
+                iters = 2 if method.endswith("_2pass") else 1
+                T, s = _timed(lambda p=p, m=models[method], it=iters: m.predict(p.source, p.target, iterations=it))
+            elif method in ("fpfh_ransac", "fgr"):
+                cfg = FallbackConfig(method="ransac" if method == "fpfh_ransac" else "fgr")
+                r, s = _timed(lambda p=p, cfg=cfg: global_register(p.source, p.target, cfg))
+                T = r.T_target_source
+            else:  # coarse_stage
+                r, s = _timed(
+                    lambda p=p: coarse_align(p.source, p.target, CoarseConfig(), model=models["efficient_dcp"])
+                )
+                T = r.T_target_source
+            Ts.append(T)
+            secs.append(s)
+            if progress:
+                progress(1)
+        rows.append(_row(method, condition, Ts, pairs, secs))
+    return rows
+
+
+def run(quick: bool, out: Path, progress=None) -> dict:
+    """Write the table 1 rows, the attention costs and the headline ratios to `out`; return them."""
+    _limit_malloc_caching()
+    t_start = time.time()
+    weights = shipped_weights_path().parent
+    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v1.pt")}
+    models["efficient_dcp_2pass"] = models["efficient_dcp"]
+    models["dcp_v2_2pass"] = models["dcp_v2"]
+    n_t1, n_so3, points = (10, 10, 4000) if quick else (100, 200, 8000)
+
+    rows = table_rows(
+        "table1",
+        _pairs(n_t1, "per_axis", points, 0),
+        models,
+        ["efficient_dcp", "dcp_v2", "efficient_dcp_2pass", "dcp_v2_2pass", "fpfh_ransac", "fgr", "coarse_stage"],
+        progress,
+    )
+    rows += table_rows(
+        "uniform_so3", _pairs(n_so3, "uniform", points, 10_000), models, ["efficient_dcp", "coarse_stage"], progress
+    )
+    attention = attention_costs([1024, 2048, 4096], quick, models["efficient_dcp"].net.cfg)
+
+    def get(method, condition, key):
+        return next(r[key] for r in rows if r["method"] == method and r["condition"] == condition)
+
+    def mem(what, kind, n, width=None):
+        return next(
+            a["peak_mib"]
+            for a in attention
+            if a["what"] == what and a["kind"] == kind and a["points"] == n and (width is None or a["width"] == width)
+        )
+
+    ratios = {
+        "rmse_r_dcp_v2_over_efficient": get("dcp_v2", "table1", "rmse_r") / get("efficient_dcp", "table1", "rmse_r"),
+        "mae_r_dcp_v2_over_efficient": get("dcp_v2", "table1", "mae_r") / get("efficient_dcp", "table1", "mae_r"),
+        "efficient_rmse_r_deg": get("efficient_dcp", "table1", "rmse_r"),
+        "efficient_mae_r_deg": get("efficient_dcp", "table1", "mae_r"),
+        "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= 2.2,
+        "efficient_mae_r_target_met": get("efficient_dcp", "table1", "mae_r") <= 1.35,
+        "attention_memory_dot_over_efficient_4096_width512": mem("attention", "dot", 4096, 512)
+        / max(mem("attention", "efficient", 4096, 512), 1e-3),
+        "attention_time_dot_over_efficient_4096_width512": next(
+            a["seconds"] for a in attention if a["what"] == "attention" and a["kind"] == "dot" and a["points"] == 4096
+        )
+        / next(
+            a["seconds"]
+            for a in attention
+            if a["what"] == "attention" and a["kind"] == "efficient" and a["points"] == 4096
+        ),
+        "network_memory_dot_over_efficient_4096": mem("network", "dot", 4096)
+        / max(mem("network", "efficient", 4096), 1e-3),
+        "coarse_stage_within_10deg_uniform_so3": get("coarse_stage", "uniform_so3", "within_10deg"),
+        "coarse_stage_within_10deg_table1": get("coarse_stage", "table1", "within_10deg"),
+    }
+    result = {
+        "rows": rows,
+        "attention": attention,
+        "ratios": ratios,
+        "models": {k: v.version for k, v in models.items()},
+        "quick": quick,
+        "seconds": time.time() - t_start,
+        "torch_threads": torch.get_num_threads(),
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(out)
+    return result

@@ -1,0 +1,72 @@
+"""`medpnet train coarse`: train Efficient DCP (or DCP-v2 with --attention dot) and write the weights."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import typer
+
+
+def train_coarse(
+    out: Path = typer.Option(Path("registration/weights"), "--out", help="Folder for <name>.pt and <name>.json."),
+    minutes: float = typer.Option(60.0, help="Wall-clock budget; the lr schedule ends with it."),
+    steps: int = typer.Option(4000, help="Optimiser steps at most."),
+    attention: str = typer.Option("efficient", help="efficient (Efficient DCP) or dot (DCP-v2)."),
+    name: str = typer.Option(None, help="Weights file stem (default edcp-v1, or dcpv2-v1 for dot)."),
+    n_points: int = typer.Option(384, help="Points per cloud in training."),
+    batch_size: int = typer.Option(4, help="Pairs per step."),
+    train_pairs: int = typer.Option(400, help="Generated base pairs (train split), re-posed every step."),
+    seed: int = typer.Option(0, help="Seed for data, init and sampling."),
+    threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
+    work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
+    log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+):
+    """Train the coarse network on generated die-cast pairs (table 1 protocol); resumes from its checkpoint."""
+    from medpnet.progress import bar
+    from registration.coarse.train import TrainConfig, train
+
+    if attention not in ("efficient", "dot"):
+        raise typer.BadParameter(f"--attention must be efficient or dot, got {attention!r}")
+    cfg = TrainConfig(
+        net=TrainConfig().net.model_copy(update={"attention": attention}),
+        name=name or ("edcp-v1" if attention == "efficient" else "dcpv2-v1"),
+        minutes=minutes,
+        steps=steps,
+        n_points=n_points,
+        batch_size=batch_size,
+        train_pairs=train_pairs,
+        seed=seed,
+        threads=threads,
+    )
+
+    def log(rec: dict) -> None:
+        line = json.dumps(rec)
+        if log_file is not None:
+            with open(log_file, "a") as f:
+                f.write(line + "\n")
+        if "rmse_r" in rec or not sys.stderr.isatty():
+            typer.echo(line, err=True)
+
+    with bar(f"train {cfg.name}", cfg.steps, quiet) as advance:
+        meta = train(cfg, out, work_dir, log=log, progress=advance)
+    best = meta["val_best"] or {}
+    typer.echo(
+        json.dumps(
+            {
+                "weights": str(out / f"{cfg.name}.pt"),
+                "version": meta["version"],
+                "steps": meta["steps"],
+                "train_seconds": meta["train_seconds"],
+                "val_rmse_r": best.get("rmse_r"),
+                "val_mae_r": best.get("mae_r"),
+            },
+            indent=2,
+        )
+    )
+
+
+def register(train_app: typer.Typer) -> None:
+    train_app.command("coarse")(train_coarse)

@@ -1,0 +1,372 @@
+"""Efficient DCP: DGCNN embedding, one Transformer block (efficient or dot attention), soft pointer, Procrustes head.
+
+Tensors inside the network are channels-first, (B, 3, N) points in the unit sphere; `CoarseModel` wraps the net
+for millimetre clouds: it subsamples, centres and scales on the way in and maps the transform back on the way out.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import Field
+from torch import nn
+
+from registration import se3
+from registration.coarse.attention import ATTENTIONS
+from registration.config import Config
+
+
+class NetConfig(Config):
+    """Architecture of the network (stored with the weights: a checkpoint rebuilds exactly its own net)."""
+
+    attention: Literal["efficient", "dot"] = Field("efficient", description="efficient = Efficient DCP; dot = DCP-v2")
+    k: int = Field(20, ge=2, description="neighbours in the DGCNN graph, built once on the input xyz")
+    edge_dims: tuple[int, int, int, int] = Field((64, 64, 128, 256), description="the four EdgeConv widths")
+    emb_dims: int = Field(512, ge=8, description="embedding width after the EdgeConv concat")
+    heads: int = Field(4, ge=1)
+    ff_dims: int = Field(1024, ge=8, description="feed-forward width in the Transformer block")
+    groups: int = Field(8, ge=1, description="GroupNorm groups (per-sample statistics: no batch-size dependence)")
+
+
+def knn(x: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (B, N, k) of the k nearest points (self included) of each point of x (B, 3, N)."""
+    xt = x.transpose(1, 2)
+    d2 = torch.cdist(xt, xt)
+    return d2.topk(k=min(k, x.shape[2]), dim=-1, largest=False).indices
+
+
+def edge_features(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """EdgeConv input (B, 6, N, k): cat(x_j - x_i, x_i) over each point's neighbours j."""
+    B, C, N = x.shape
+    k = idx.shape[-1]
+    xt = x.transpose(1, 2)  # (B, N, C)
+    flat = idx.reshape(B, N * k) + (torch.arange(B, device=x.device) * N)[:, None]
+    neigh = xt.reshape(B * N, C)[flat.reshape(-1)].reshape(B, N, k, C)
+    centre = xt[:, :, None, :].expand(B, N, k, C)
+    return torch.cat([neigh - centre, centre], dim=-1).permute(0, 3, 1, 2).contiguous()
+
+
+class DGCNN(nn.Module):
+    """DCP's DGCNN: the graph is built once on xyz and four EdgeConvs run in series; max over k after each."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        self.k = cfg.k
+        layers, c_in = [], 6
+        for c in cfg.edge_dims:
+            layers.append(
+                nn.Sequential(nn.Conv2d(c_in, c, 1, bias=False), nn.GroupNorm(cfg.groups, c), nn.LeakyReLU(0.2))
+            )
+            c_in = c
+        self.edge = nn.ModuleList(layers)
+        self.project = nn.Sequential(
+            nn.Conv1d(sum(cfg.edge_dims), cfg.emb_dims, 1, bias=False),
+            nn.GroupNorm(cfg.groups, cfg.emb_dims),
+            nn.LeakyReLU(0.2),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = edge_features(x, knn(x, self.k))
+        pooled = []
+        for layer in self.edge:
+            h = layer(h)
+            pooled.append(h.max(dim=-1).values)
+        return self.project(torch.cat(pooled, dim=1))  # (B, emb, N)
+
+
+class MultiHeadAttention(nn.Module):
+    """Multi-head attention whose kernel is `efficient_attention` or `dot_product_attention`."""
+
+    def __init__(self, dims: int, heads: int, kind: str):
+        super().__init__()
+        if dims % heads:
+            raise ValueError(f"emb_dims {dims} is not divisible by heads {heads}")
+        self.heads, self.kernel = heads, ATTENTIONS[kind]
+        self.q, self.k, self.v, self.out = (nn.Linear(dims, dims) for _ in range(4))
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        B, N, D = x.shape
+        M = memory.shape[1]
+
+        def split(t: torch.Tensor, n: int) -> torch.Tensor:
+            return t.reshape(B, n, self.heads, D // self.heads).transpose(1, 2)
+
+        o = self.kernel(split(self.q(x), N), split(self.k(memory), M), split(self.v(memory), M))
+        return self.out(o.transpose(1, 2).reshape(B, N, D))
+
+
+class TransformerBlock(nn.Module):
+    """DCP-v2's one-layer encoder/decoder (pre-norm): decode(encode(x), y) is y's embedding conditioned on x."""
+
+    def __init__(self, cfg: NetConfig):
+        super().__init__()
+        d = cfg.emb_dims
+
+        def ff() -> nn.Module:
+            return nn.Sequential(nn.Linear(d, cfg.ff_dims), nn.ReLU(), nn.Linear(cfg.ff_dims, d))
+
+        self.enc_attn, self.enc_ff = MultiHeadAttention(d, cfg.heads, cfg.attention), ff()
+        self.dec_self, self.dec_cross = (MultiHeadAttention(d, cfg.heads, cfg.attention) for _ in range(2))
+        self.dec_ff = ff()
+        self.norms = nn.ModuleList(nn.LayerNorm(d) for _ in range(7))
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        n = self.norms
+        h = n[0](x)
+        x = x + self.enc_attn(h, h)
+        x = x + self.enc_ff(n[1](x))
+        return n[2](x)
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        n, memory = self.norms, self.encode(x)
+        h = n[3](y)
+        y = y + self.dec_self(h, h)
+        y = y + self.dec_cross(n[4](y), memory)
+        y = y + self.dec_ff(n[5](y))
+        return n[6](y)
+
+
+class _TopEigenvector(torch.autograd.Function):
+    """Eigenvector of the largest eigenvalue of a symmetric (B, 4, 4) matrix, with a guarded backward.
+
+    d v1 = sum_j v_j v_j^T dA v1 / (l1 - l_j): the gap is clamped, so a (near-)degenerate top eigenvalue,
+    which is what makes SVD/eigh backward return inf/NaN, gives a bounded gradient instead.
+    """
+
+    @staticmethod
+    def forward(ctx, A: torch.Tensor) -> torch.Tensor:
+        evals, evecs = torch.linalg.eigh(A)
+        ctx.save_for_backward(evals, evecs)
+        return evecs[..., -1]
+
+    @staticmethod
+    def backward(ctx, grad_v: torch.Tensor) -> torch.Tensor:
+        evals, evecs = ctx.saved_tensors
+        v1, others = evecs[..., -1], evecs[..., :-1]  # (B, 4), (B, 4, 3)
+        scale = evals.abs().amax(dim=-1, keepdim=True).clamp_min(1e-12)
+        gaps = (evals[..., -1:] - evals[..., :-1]).clamp_min(1e-6 * scale)  # (B, 3)
+        coeff = (others * grad_v[..., :, None]).sum(dim=-2) / gaps  # (B, 3)
+        grad_A = (others * coeff[..., None, :]).sum(dim=-1)[..., :, None] * v1[..., None, :]
+        grad_A = 0.5 * (grad_A + grad_A.transpose(-1, -2))
+        return torch.nan_to_num(grad_A, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = q.unbind(-1)
+    return torch.stack(
+        [
+            torch.stack([w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            torch.stack([2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)], -1),
+            torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z], -1),
+        ],
+        -2,
+    )
+
+
+def procrustes(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | None = None):
+    """Weighted least-squares rigid fit dst ~ R src + t for (B, N, 3) pairs; returns R (B, 3, 3), t (B, 3).
+
+    The SVD head of DCP (Kabsch with the reflection fix), solved as Horn's quaternion eigenproblem, which gives
+    the same optimal proper rotation and always has det(R) = +1 (no reflection case to patch). Runs in float64.
+    """
+    dtype = src.dtype
+    src, dst = src.double(), dst.double()
+    if weights is None:
+        w = torch.full(src.shape[:2], 1.0 / src.shape[1], dtype=torch.float64, device=src.device)
+    else:
+        w = weights.double() / weights.double().sum(dim=1, keepdim=True).clamp_min(1e-12)
+    cs = (w[..., None] * src).sum(1)
+    cd = (w[..., None] * dst).sum(1)
+    S = torch.einsum("bn,bni,bnj->bij", w, src - cs[:, None], dst - cd[:, None])  # S_ab = sum w x_a y_b
+    Sxx, Sxy, Sxz = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    Syx, Syy, Syz = S[:, 1, 0], S[:, 1, 1], S[:, 1, 2]
+    Szx, Szy, Szz = S[:, 2, 0], S[:, 2, 1], S[:, 2, 2]
+    Nm = torch.stack(
+        [
+            torch.stack([Sxx + Syy + Szz, Syz - Szy, Szx - Sxz, Sxy - Syx], -1),
+            torch.stack([Syz - Szy, Sxx - Syy - Szz, Sxy + Syx, Szx + Sxz], -1),
+            torch.stack([Szx - Sxz, Sxy + Syx, -Sxx + Syy - Szz, Syz + Szy], -1),
+            torch.stack([Sxy - Syx, Szx + Sxz, Syz + Szy, -Sxx - Syy + Szz], -1),
+        ],
+        -2,
+    )
+    R = _quaternion_to_matrix(_TopEigenvector.apply(Nm))
+    t = cd - (R @ cs[..., None])[..., 0]
+    return R.to(dtype), t.to(dtype)
+
+
+class EfficientDCP(nn.Module):
+    """DCP-v2 with a switchable attention kernel; forward(src, tgt) gives R, t (tgt ~ R src + t) and the pointer."""
+
+    def __init__(self, cfg: NetConfig | None = None):
+        super().__init__()
+        self.cfg = cfg or NetConfig()
+        self.embed = DGCNN(self.cfg)
+        self.block = TransformerBlock(self.cfg)
+
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor):
+        """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M)."""
+        e_src = self.embed(src).transpose(1, 2)  # (B, N, D)
+        e_tgt = self.embed(tgt).transpose(1, 2)
+        # Each cloud's embedding, conditioned on the other, added as a residual (DCP-v2).
+        e_src, e_tgt = e_src + self.block(e_tgt, e_src), e_tgt + self.block(e_src, e_tgt)
+        scores = torch.softmax(e_src @ e_tgt.transpose(1, 2) / e_src.shape[-1] ** 0.5, dim=-1)
+        corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
+        R, t = procrustes(src.transpose(1, 2), corr)
+        return R, t, scores
+
+
+# ---- millimetre clouds in and out ---------------------------------------------------------------------------
+
+
+def normalise_pair(source: np.ndarray, target: np.ndarray, centre: str = "per_cloud"):
+    """Centre each cloud (or both on one common centre) and scale both by one factor into the unit sphere.
+
+    Returns (src_n, tgt_n, (c_s, c_t, scale)); `denormalise_T` maps a normalised transform back to mm exactly.
+    """
+    if centre == "common":
+        c = np.concatenate([source, target]).mean(axis=0)
+        c_s = c_t = c
+    else:
+        c_s, c_t = source.mean(axis=0), target.mean(axis=0)
+    s, t = source - c_s, target - c_t
+    scale = float(max(np.linalg.norm(s, axis=1).max(), np.linalg.norm(t, axis=1).max(), 1e-9))
+    return s / scale, t / scale, (c_s, c_t, scale)
+
+
+def normalise_T(T_target_source: np.ndarray, frame) -> np.ndarray:
+    """The mm transform expressed between the normalised clouds of `normalise_pair`."""
+    c_s, c_t, scale = frame
+    R, t = T_target_source[:3, :3], T_target_source[:3, 3]
+    return se3.make_T(R, (R @ c_s + t - c_t) / scale)
+
+
+def denormalise_T(T_norm: np.ndarray, frame) -> np.ndarray:
+    """Inverse of `normalise_T`: tgt = R (src - c_s)/s * s + ... back in millimetres."""
+    c_s, c_t, scale = frame
+    R, t = T_norm[:3, :3], T_norm[:3, 3]
+    return se3.make_T(R, scale * t + c_t - R @ c_s)
+
+
+def subsample(points: np.ndarray, n: int, rng: np.random.Generator, method: str = "random") -> np.ndarray:
+    """n points of a cloud: random (with replacement only if the cloud is smaller) or farthest-point."""
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:
+        raise ValueError("cannot subsample an empty cloud")
+    if method == "fps" and len(points) > n:
+        pre = points[rng.choice(len(points), min(len(points), 8 * n), replace=False)]
+        return farthest_point_sample(pre, n, int(rng.integers(len(pre))))
+    return points[rng.choice(len(points), n, replace=len(points) < n)]
+
+
+def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Greedy farthest-point subsampling to n points (O(n N))."""
+    chosen = np.empty(n, dtype=np.int64)
+    chosen[0] = start
+    d = np.linalg.norm(points - points[start], axis=1)
+    for i in range(1, n):
+        chosen[i] = int(np.argmax(d))
+        d = np.minimum(d, np.linalg.norm(points - points[chosen[i]], axis=1))
+    return points[chosen]
+
+
+class CoarseModel:
+    """A trained network with its version and metadata: predict(source, target) -> T_target_source in mm."""
+
+    def __init__(self, net: EfficientDCP, version: str, metadata: dict | None = None):
+        self.net = net.eval()
+        self.version = version
+        self.metadata = metadata or {}
+
+    @property
+    def attention(self) -> str:
+        return self.net.cfg.attention
+
+    def predict(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        n_points: int | None = None,
+        iterations: int = 1,
+        sampling: str = "random",
+        centre: str | None = None,
+        seed: int = 0,
+    ) -> np.ndarray:
+        """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source."""
+        source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
+        n = n_points or int(self.metadata.get("n_points", 1024))
+        centre = centre or self.metadata.get("centre", "per_cloud")
+        rng = np.random.default_rng(seed)
+        src, tgt = subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
+        T = np.eye(4)
+        for _ in range(max(1, iterations)):
+            s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
+            with torch.no_grad():
+                R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n))
+            T_step = denormalise_T(se3.make_T(R[0].double().numpy(), t[0].double().numpy()), frame)
+            T = se3.compose(T_step, T)
+        return T
+
+
+def _as_tensor(points: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(points.T, dtype=np.float32))[None]
+
+
+def _check_cloud(points, name: str) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 3 or not np.all(np.isfinite(points)):
+        raise ValueError(f"{name}: expected a finite (N, 3) cloud with N >= 3, got shape {points.shape}")
+    return points
+
+
+# ---- weights on disk -----------------------------------------------------------------------------------------
+
+SHIPPED_NAME = "edcp-v1.pt"
+
+
+def shipped_weights_path() -> Path:
+    """registration/weights/edcp-v1.pt inside the installed package (no setup needed)."""
+    return Path(str(resources.files("registration") / "weights" / SHIPPED_NAME))
+
+
+def save_coarse_model(path: str | Path, net: EfficientDCP, metadata: dict, half: bool = True) -> str:
+    """Write `path` (.pt, tensors only) and its .json metadata next to it; return the version string."""
+    path = Path(path)
+    state = {k: (v.half() if half and v.is_floating_point() else v).contiguous() for k, v in net.state_dict().items()}
+    digest = hashlib.sha256()
+    for k in sorted(state):
+        digest.update(k.encode())
+        digest.update(state[k].float().numpy().tobytes())
+    version = f"{path.stem}-{digest.hexdigest()[:8]}"
+    meta = {**metadata, "version": version, "net": net.cfg.model_dump(mode="json")}
+    blob = {"state_dict": state, "metadata_json": json.dumps(meta, sort_keys=True)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+    json_path = path.with_suffix(".json")
+    json_tmp = json_path.with_suffix(".json.tmp")
+    json_tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    json_tmp.replace(json_path)
+    return version
+
+
+def load_coarse_model(path: str | Path | None = None) -> CoarseModel:
+    """Load a coarse model (path None = the shipped weights); a missing or corrupt file raises naming it."""
+    path = Path(path) if path is not None else shipped_weights_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: coarse model weights not found")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        meta = json.loads(blob["metadata_json"])
+        net = EfficientDCP(NetConfig(**meta["net"]))
+        net.load_state_dict({k: v.float() for k, v in blob["state_dict"].items()})
+    except Exception as exc:  # torch/pickle/json/key errors all mean the same thing to the caller
+        raise ValueError(f"{path}: not a valid coarse model weights file ({type(exc).__name__}: {exc})") from exc
+    return CoarseModel(net, meta.get("version", path.stem), meta)

@@ -1,0 +1,132 @@
+"""The coarse stage: every hypothesis (network, FPFH + RANSAC, robot-pose prior, identity, centroid) is verified
+with a short ICP and the one that fits best is kept, so a wrong network guess (an unseen shape, a rotation
+beyond the training range) is caught by the global fallback instead of being handed to the fine stage.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from pydantic import Field
+
+from registration import se3
+from registration.coarse.fallback import FallbackConfig, as_cloud, global_register, pair_voxel_mm
+from registration.coarse.model import CoarseModel, load_coarse_model
+from registration.config import Config
+from registration.results import StageResult
+
+reg = o3d.pipelines.registration
+
+
+class CoarseConfig(Config):
+    """Coarse stage: which hypotheses to try and how to verify them."""
+
+    model_path: str | None = Field(None, description="coarse network weights; None = the shipped Efficient DCP")
+    use_network: bool = True
+    n_points: int | None = Field(None, ge=16, description="points per cloud for the network; None = its training N")
+    network_iterations: int = Field(2, ge=1, description="network passes, each on the re-posed source")
+    sampling: Literal["random", "fps"] = "random"
+    fallback: FallbackConfig = Field(default_factory=FallbackConfig)
+    use_fallback: Literal["always", "auto", "never"] = Field(
+        "auto", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
+    )
+    accept_fitness: float = Field(0.8, ge=0, le=1, description="verified fitness that makes the fallback unneeded")
+    include_identity: bool = True
+    include_centroid: bool = True
+    verify_points: int = Field(2500, ge=100, description="downsampled target size for verification (sets the voxel)")
+    verify_iterations: int = Field(20, ge=1, description="ICP iterations per verification level (two levels)")
+    verify_distance_voxels: float = Field(1.5, gt=0, description="inlier distance of the verified fitness")
+    min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
+
+
+def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return se3.make_T(None, np.asarray(target).mean(axis=0) - np.asarray(source).mean(axis=0))
+
+
+class _Verifier:
+    """Short point-to-plane ICP on downsampled clouds: refines a hypothesis and scores it (fitness, RMSE)."""
+
+    def __init__(self, source: np.ndarray, target: np.ndarray, config: CoarseConfig):
+        self.voxel = pair_voxel_mm(target, config.verify_points)
+        self.src = as_cloud(source).voxel_down_sample(self.voxel)
+        self.tgt = as_cloud(target).voxel_down_sample(self.voxel)
+        self.tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * self.voxel, max_nn=30))
+        self.config = config
+
+    def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
+        c = self.config
+        crit = reg.ICPConvergenceCriteria(max_iteration=c.verify_iterations)
+        est = reg.TransformationEstimationPointToPlane()
+        for dist in (5.0 * self.voxel, c.verify_distance_voxels * self.voxel):
+            T = np.asarray(reg.registration_icp(self.src, self.tgt, dist, T, est, crit).transformation).copy()
+        ev = reg.evaluate_registration(self.src, self.tgt, c.verify_distance_voxels * self.voxel, T)
+        rmse = float(ev.inlier_rmse) if ev.fitness > 0 else float("inf")
+        return T, float(ev.fitness), rmse
+
+
+def coarse_align(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: CoarseConfig | None = None,
+    model: CoarseModel | None = None,
+    prior_T_target_source: np.ndarray | None = None,
+) -> StageResult:
+    """Coarse T_target_source: the best-verified of the network, fallback, prior, identity and centroid guesses."""
+    config = config or CoarseConfig()
+    t0 = time.perf_counter()
+    source, target = np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    for name, pts in (("source", source), ("target", target)):
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"{name}: expected a finite (N, 3) cloud with N >= 10, got shape {pts.shape}")
+    verify = _Verifier(source, target, config)
+    hypotheses: list[dict] = []
+    timings: dict[str, float] = {}
+
+    def add(name: str, T: np.ndarray, **info) -> None:
+        t = time.perf_counter()
+        T_ref, fitness, rmse = verify(T)
+        timings[f"verify_{name}"] = time.perf_counter() - t
+        hypotheses.append(
+            {"name": name, "fitness": fitness, "rmse_mm": rmse, "T_target_source": se3.as_list(T_ref),
+             "T_initial": se3.as_list(T), **info}
+        )  # fmt: skip
+
+    if prior_T_target_source is not None:
+        add("prior", np.asarray(prior_T_target_source, dtype=np.float64))
+    if config.use_network:
+        model = model or load_coarse_model(config.model_path)
+        t = time.perf_counter()
+        T_net = model.predict(
+            source, target, n_points=config.n_points, iterations=config.network_iterations, sampling=config.sampling
+        )
+        timings["network"] = time.perf_counter() - t
+        add("network", T_net, model_version=model.version)
+    if config.include_identity:
+        add("identity", np.eye(4))
+    if config.include_centroid:
+        add("centroid", _centroid_T(source, target))
+    verified = max((h["fitness"] for h in hypotheses), default=0.0)
+    if config.use_fallback == "always" or (config.use_fallback == "auto" and verified < config.accept_fitness):
+        g = global_register(source, target, config.fallback)
+        timings[config.fallback.method] = g.seconds
+        add(config.fallback.method, g.T_target_source, raw_fitness=g.fitness)
+
+    # Highest verified fitness wins; within 0.01 of it, the lower residual.
+    top = max(h["fitness"] for h in hypotheses)
+    best = min((h for h in hypotheses if h["fitness"] >= top - 0.01), key=lambda h: h["rmse_mm"])
+    converged = best["fitness"] >= config.min_fitness
+    return StageResult(
+        method="coarse",
+        T_target_source=se3.from_list(best["T_target_source"]),
+        fitness=best["fitness"],
+        rmse_mm=best["rmse_mm"],
+        converged=converged,
+        seconds=time.perf_counter() - t0,
+        iterations=[config.verify_iterations, config.verify_iterations],
+        message=f"chose {best['name']} (fitness {best['fitness']:.3f})"
+        + ("" if converged else f": below min_fitness {config.min_fitness}"),
+        extra={"hypotheses": hypotheses, "chosen": best["name"], "voxel_mm": verify.voxel, "timings": timings},
+    )
