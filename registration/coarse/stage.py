@@ -9,16 +9,14 @@ import time
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 from pydantic import Field
 
 from registration import se3
-from registration.coarse.fallback import FallbackConfig, as_cloud, global_register, pair_voxel_mm
+from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
+from registration.icp import ICPConfig, multiscale_icp
 from registration.results import StageResult
-
-reg = o3d.pipelines.registration
 
 
 class CoarseConfig(Config):
@@ -31,14 +29,14 @@ class CoarseConfig(Config):
     sampling: Literal["random", "fps"] = "random"
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
     use_fallback: Literal["always", "auto", "never"] = Field(
-        "auto", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
+        "always", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
     )
     accept_fitness: float = Field(0.8, ge=0, le=1, description="verified fitness that makes the fallback unneeded")
     include_identity: bool = True
     include_centroid: bool = True
     verify_points: int = Field(2500, ge=100, description="downsampled target size for verification (sets the voxel)")
-    verify_iterations: int = Field(20, ge=1, description="ICP iterations per verification level (two levels)")
-    verify_distance_voxels: float = Field(1.5, gt=0, description="inlier distance of the verified fitness")
+    verify_iterations: int = Field(15, ge=1, description="ICP iterations per verification level (two levels)")
+    verify_distance_voxels: float = Field(2.0, gt=0, description="inlier distance of the verified fitness (voxels)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
 
 
@@ -47,24 +45,26 @@ def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 class _Verifier:
-    """Short point-to-plane ICP on downsampled clouds: refines a hypothesis and scores it (fitness, RMSE)."""
+    """A short, cheap `multiscale_icp` (two voxel levels, no raw final level) that refines and scores a hypothesis."""
 
     def __init__(self, source: np.ndarray, target: np.ndarray, config: CoarseConfig):
         self.voxel = pair_voxel_mm(target, config.verify_points)
-        self.src = as_cloud(source).voxel_down_sample(self.voxel)
-        self.tgt = as_cloud(target).voxel_down_sample(self.voxel)
-        self.tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * self.voxel, max_nn=30))
-        self.config = config
+        self.source, self.target = source, target
+        self.icp = ICPConfig(
+            method="point_to_plane",
+            final_method="same",
+            coarse_point_to_point=1,  # the wider basin first: a hypothesis may be 10-20 deg off
+            voxels_mm=[2.0 * self.voxel, self.voxel],
+            final_level=False,
+            coarse_correspondence_factor=5.0,
+            correspondence_factor=config.verify_distance_voxels,
+            max_iterations=config.verify_iterations,
+            min_fitness=config.min_fitness,
+        )
 
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
-        c = self.config
-        crit = reg.ICPConvergenceCriteria(max_iteration=c.verify_iterations)
-        est = reg.TransformationEstimationPointToPlane()
-        for dist in (5.0 * self.voxel, c.verify_distance_voxels * self.voxel):
-            T = np.asarray(reg.registration_icp(self.src, self.tgt, dist, T, est, crit).transformation).copy()
-        ev = reg.evaluate_registration(self.src, self.tgt, c.verify_distance_voxels * self.voxel, T)
-        rmse = float(ev.inlier_rmse) if ev.fitness > 0 else float("inf")
-        return T, float(ev.fitness), rmse
+        r = multiscale_icp(self.source, self.target, T, self.icp)
+        return r.T_target_source, float(r.fitness), float(r.rmse_mm)
 
 
 def coarse_align(
