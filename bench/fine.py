@@ -198,7 +198,7 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
     for m in PEER_NAMES:
         if m.startswith("pcl_") and not pcl[m]:
             notes.append(f"{m} skipped: {peers.PCL_BINARIES[m]} not installed (make bench-deps installs pcl-tools)")
-    pcl_timeout = 20.0 if quick else 60.0
+    pcl_timeout = 10.0 if quick else 60.0
     rows: list[dict] = []
     errors: list[str] = []
 
@@ -222,7 +222,8 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
     modes = _parallel_modes(next(_pairs({}, table_n, [0])), repeats=1 if quick else 3)
     for n in scale_ns:
         pair = next(_pairs({}, n, [0]))
-        names = scale_methods if n > 200_000 else [m for m in methods if m != "pcl_icp"]
+        # Quick: only ours and the fastest peers on the curve; full: every peer up to 2e5, then the fastest.
+        names = scale_methods if (quick or n > 200_000) else [m for m in methods if m != "pcl_icp"]
         measure(f"scale_{n:.0e}_clean".replace("+0", ""), [pair], names, n)
         del pair
 

@@ -19,7 +19,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, prepare, pyramid_voxels, random_subset, to_cloud
+from registration.preprocess import Prepared, prepare, pyramid_voxels, random_subset, subset_spacing_mm, to_cloud
 from registration.results import StageResult
 
 reg = o3d.pipelines.registration
@@ -112,7 +112,12 @@ def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig 
 
 def _run(p: Prepared, config: ICPConfig) -> StageResult:
     t0 = time.perf_counter()
-    voxels = config.voxels_mm or pyramid_voxels(p.extent_mm, p.spacing_mm, config.coarse_fraction, config.fine_spacings)
+    fine = config.fine_spacings
+    if config.final_level:
+        # Levels finer than twice the final subset's spacing cost the most and add nothing the final level lacks.
+        sub = subset_spacing_mm(p.spacing_mm, len(p.target), config.final_target_points)
+        fine = max(fine, 2.0 * sub / p.spacing_mm)
+    voxels = config.voxels_mm or pyramid_voxels(p.extent_mm, p.spacing_mm, config.coarse_fraction, fine)
     p.build(voxels)
     if config.final_level:
         voxels = [*voxels, 0.0]  # placeholder: the final level's spacing is set by its subset

@@ -21,7 +21,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, prepare, random_subset, voxel_keys
+from registration.preprocess import Prepared, prepare, random_subset, subset_spacing_mm, voxel_keys
 from registration.results import StageResult
 
 _NEIGHBOURS7 = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
@@ -49,12 +49,16 @@ class NDTConfig(Config):
     seed: int = 0
 
 
-def resolutions(extent_mm: float, spacing_mm: float, config: NDTConfig) -> list[float]:
-    """Cell sizes coarse to fine: halving from extent x coarse_fraction to fine_spacings x spacing."""
+def resolutions(extent_mm: float, spacing_mm: float, config: NDTConfig, subset_spacing: float = 0.0) -> list[float]:
+    """Cell sizes coarse to fine: halving from extent x coarse_fraction to fine_spacings x spacing.
+
+    Cells never go finer than the final source subset's spacing: past that a cell sees fewer source
+    points than it has target points, and on dense clouds the extra levels only cost time.
+    """
     if config.resolutions_mm:
         return list(config.resolutions_mm)
     out = [extent_mm * config.coarse_fraction]
-    fine = spacing_mm * config.fine_spacings
+    fine = max(spacing_mm * config.fine_spacings, subset_spacing)
     while out[-1] / 2.0 >= fine * 0.99:
         out.append(out[-1] / 2.0)
     return out
@@ -250,8 +254,10 @@ def multiscale_ndt(source, target, init_T_target_source=None, config: NDTConfig 
 
 def _run(p: Prepared, config: NDTConfig) -> StageResult:
     t0 = time.perf_counter()
-    res = resolutions(p.extent_mm, p.spacing_mm, config)
+    sub = subset_spacing_mm(p.spacing_mm, len(p.source), config.final_source_points)
+    res = resolutions(p.extent_mm, p.spacing_mm, config, sub)
     grids = build_grids(p.target, res, config)
+    p.build([r * config.source_voxel_ratio for r in res[:-1]], which=("source",))
     T = p.init_T_target_source.copy()
     iterations: list[int] = []
     levels: list[dict] = []

@@ -47,17 +47,20 @@ def robust_extent_mm(points: np.ndarray) -> float:
     return float(max(np.linalg.norm(hi - lo), 1e-6))
 
 
-def point_spacing_mm(points: np.ndarray, extent_mm: float | None = None) -> float:
+def point_spacing_mm(points: np.ndarray, extent_mm: float | None = None, sample: int = 200_000) -> float:
     """Mean point spacing from the occupied surface area: sqrt(area / N).
 
     The area comes from the count of occupied voxels of side h = extent/150; a plane crosses about
     1.5 voxels per h^2 of its area on average over orientations, hence the 1.5. No KD-tree is built.
+    Large clouds are estimated on a random sample (spacing scales as 1/sqrt(N)).
     """
     extent = extent_mm or robust_extent_mm(points)
+    n = len(points)
+    if n > sample:
+        points = points[:: n // sample]
     h = extent / 150.0
-    keys = voxel_keys(points, h)
-    area = len(np.unique(keys)) * h * h / 1.5
-    return float(np.sqrt(area / len(points)))
+    area = len(np.unique(voxel_keys(points, h))) * h * h / 1.5
+    return float(np.sqrt(area / len(points)) * np.sqrt(len(points) / n))
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -77,6 +80,13 @@ def pyramid_voxels(extent_mm: float, spacing_mm: float, coarse_fraction: float, 
     if voxels[-1] > fine * 1.5:
         voxels.append(fine)
     return voxels
+
+
+def subset_spacing_mm(spacing_mm: float, n_points: int, n_subset: int) -> float:
+    """Point spacing of a random subset of n_subset out of n_points (n_subset <= 0: all)."""
+    if n_subset <= 0 or n_subset >= n_points:
+        return spacing_mm
+    return spacing_mm * float(np.sqrt(n_points / n_subset))
 
 
 def random_subset(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
@@ -111,11 +121,11 @@ class Prepared:
             self._levels[key] = voxel_downsample(base, voxel, weights)
         return self._levels[key]
 
-    def build(self, voxels: list[float]) -> None:
+    def build(self, voxels: list[float], which: tuple[str, ...] = ("target", "source")) -> None:
         """Fill the cache fine to coarse so every level but the finest comes from a small cloud."""
         for v in sorted(voxels):
-            self.level("target", v)
-            self.level("source", v)
+            for w in which:
+                self.level(w, v)
 
 
 def prepare(source, target, init_T_target_source, stray_spacings: float = 4.0, stray_min_points: int = 3) -> Prepared:
@@ -151,6 +161,14 @@ def voxel_downsample(points: np.ndarray, voxel: float, weights: np.ndarray | Non
 
 
 def density_mask(points: np.ndarray, voxel: float, min_points: int) -> np.ndarray:
-    """True for points whose voxel holds at least min_points points: isolated stray returns fail it."""
-    _, inverse, counts = np.unique(voxel_keys(points, voxel), return_inverse=True, return_counts=True)
-    return counts[inverse] >= min_points
+    """True for points whose voxel holds at least min_points points: isolated stray returns fail it.
+
+    Counts go through a hash table (bincount) rather than a sort: O(N). A stray return that shares a
+    slot with a surface voxel survives, which the table's size (8 slots per point, at most 2^24) keeps rare.
+    """
+    keys = voxel_keys(points, voxel)
+    bits = int(min(24, max(10, np.ceil(np.log2(8 * len(points))))))
+    # Fibonacci hashing: the top bits of key * 2^64 / phi spread neighbouring voxels over the table.
+    slot = ((keys.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits)).astype(np.int64)
+    counts = np.bincount(slot, minlength=1 << bits)
+    return counts[slot] >= min_points
