@@ -93,12 +93,19 @@ class BenchFile:
                 return rows_from_table(data[key])
         return []
 
+    def started(self) -> str:
+        """When the bench ran, as recorded; else when the file was written."""
+        started = started_text(self.data)
+        if started == "unknown" and self.path.is_file():
+            mtime = datetime.fromtimestamp(self.path.stat().st_mtime, UTC).strftime("%Y-%m-%d %H:%M UTC")
+            started = f"not recorded (file written {mtime})"
+        return started
+
     def provenance(self) -> str:
         """'machine ..., started ...' as the file records them."""
         if self.data is None:
             return f"{self.path.name}: {self.problem}"
-        started = started_text(self.data)
-        return f"{self.path.name}, machine: {machine_text(self.data.get('machine'))}, started: {started}"
+        return f"{self.path.name}, machine: {machine_text(self.data.get('machine'))}, started: {self.started()}"
 
 
 def started_text(data: dict | None) -> str:
@@ -791,24 +798,28 @@ def plot_attention(coarse: BenchFile, path: Path) -> bool:
     if not entries:
         return False
     name_key = next((k for k in ("attention", "variant", "method", "name", "kind") if k in entries[0]), None)
-    part_key = next((k for k in ("part", "scope", "what", "module") if k in entries[0]), None)
+    # Series: the variant, what was timed (attention alone or the network) and the width when it varies.
+    extra_keys = [k for k in ("what", "part", "scope", "module", "width") if len({str(e.get(k)) for e in entries}) > 1]
     n_key = next((k for k in ("n_points", "points", "n") if k in entries[0]), None)
     if name_key is None or n_key is None:
         return False
-    y_keys = [k for k in ("seconds", "peak_mb") if any(_num(e.get(k)) for e in entries)]
+    y_keys = [k for k in ("seconds", "peak_mb", "peak_mib") if any(_num(e.get(k)) for e in entries)]
     if not y_keys:
         return False
     plt = _plt()
     fig, axes = plt.subplots(1, len(y_keys), figsize=(5.5 * len(y_keys), 4.4), layout="constrained", squeeze=False)
     for ax, key in zip(axes[0], y_keys, strict=True):
-        for label, es in group(entries, name_key, *([part_key] if part_key else [])).items():
+        for label, es in group(entries, name_key, *extra_keys).items():
             pts = sorted((_num(e.get(n_key)), _num(e.get(key))) for e in es if _num(e.get(n_key)) and _num(e.get(key)))
             if pts:
-                ax.plot(*zip(*pts, strict=True), marker="o", label=" / ".join(str(v) for v in label))
+                names = [str(label[0])] + [
+                    f"{k} {v}" if k == "width" else str(v) for k, v in zip(extra_keys, label[1:], strict=True)
+                ]
+                ax.plot(*zip(*pts, strict=True), marker="o", label=", ".join(names))
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("points per cloud")
-        ax.set_ylabel({"seconds": "time (s)", "peak_mb": "peak memory (MB)"}[key])
+        ax.set_ylabel({"seconds": "time (s)", "peak_mb": "peak memory (MB)", "peak_mib": "peak memory (MiB)"}[key])
         ax.grid(True, which="both", alpha=0.3)
         _legend(ax, fontsize=7)
     fig.suptitle("Efficient vs dot-product attention: cost vs number of points")
@@ -857,7 +868,7 @@ def build_report(
             [
                 f"{bf.name}.json",
                 machine_text(bf.data.get("machine")) if bf.data else "",
-                str(bf.data.get("started") or "unknown") if bf.data else "",
+                bf.started() if bf.data else "",
                 f"{len(bf.rows)} rows" if bf.data else f"{NOT_MEASURED}: {bf.problem}",
             ]
             for bf in files.values()

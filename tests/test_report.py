@@ -69,14 +69,19 @@ def _coarse() -> dict:
         )
         for m, v in (("efficient_dcp", 2.5), ("dcp_v2", 3.0), ("fpfh_ransac", 9.0))
     ]
+    # The shape bench/coarse.py writes: attention alone and the whole network, efficient vs dot.
     attention = [
         {
-            "attention": kind,
-            "n_points": n,
+            "what": what,
+            "kind": kind,
+            "points": n,
+            "width": 512,
+            "heads": 4,
             "seconds": n * k / 1e4,
-            "peak_mb": (n / 1024) ** (1 if kind == "efficient" else 2),
+            "peak_mib": n**p / 1e3,
         }
-        for kind, k in (("efficient", 1.0), ("dot", 2.0))
+        for what in ("attention", "network")
+        for kind, k, p in (("efficient", 1.0, 1), ("dot", 2.0, 2))
         for n in (1024, 2048, 4096)
     ]
     return {
