@@ -344,7 +344,9 @@ def table1(doc: Doc, coarse: BenchFile) -> None:
     ]
     rows = [[name, "paper", *(fmt(v, 7) for v in vals), "", ""] for name, vals in PAPER_TABLE1.items()]
     for (method, condition), rs in group(coarse.rows, "method", "condition").items():
-        paper = PAPER_TABLE1.get(PAPER_NAME.get(method, ""))
+        # Only the paper's own protocol compares with its figures (not, e.g., uniform SO(3) rotations).
+        same_protocol = "table1" in str(condition) or len({r.get("condition") for r in coarse.rows}) == 1
+        paper = PAPER_TABLE1.get(PAPER_NAME.get(method, "")) if same_protocol else None
         rmse_r = aggregate(rs, "rmse_r")
         rows.append(
             [
