@@ -31,7 +31,7 @@ class NDTConfig(Config):
     """Multi-scale NDT; the defaults register 200k-point scans of 100-500 mm parts to about 0.01 mm."""
 
     resolutions_mm: list[float] | None = Field(None, description="explicit cell sizes, coarse to fine; None = auto")
-    coarse_fraction: float = Field(0.2, gt=0, description="coarsest cell / target bounding-box diagonal")
+    coarse_fraction: float = Field(0.25, gt=0, description="coarsest cell / target bounding-box diagonal")
     fine_spacings: float = Field(4.0, gt=0, description="finest cell in units of the target point spacing")
     source_voxel_ratio: float = Field(0.5, gt=0, description="source voxel / cell size on all but the final level")
     final_source_points: int = Field(20_000, ge=0, description="raw source points at the finest level (0 = all)")
