@@ -35,8 +35,13 @@ class PreviewConfig(Config):
         None, gt=0, description="top of the colour scale; None = the 95th percentile of the overlap's residuals"
     )
     outside_mm: float | None = Field(
-        None, gt=0, description="residuals above this are drawn grey as outside the overlap; None = 5 x the median"
+        None,
+        gt=0,
+        description="source points farther than this from any target point are drawn grey (outside the overlap); "
+        "None = 5 x the median distance",
     )
+    max_residual_points: int = Field(1_000_000, ge=100, description="target points the residuals are measured against")
+    normal_k: int = Field(16, ge=3, description="neighbours for the target normals of the point-to-plane residual")
     colormap: str = Field("viridis", description="matplotlib colour map for the residuals")
     view_direction: tuple[float, float, float] | None = Field(
         None, description="camera sits along this direction from the scene; None = face-on to the target, tilted"
@@ -68,6 +73,30 @@ def _subsample(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarr
     if len(points) <= n:
         return np.arange(len(points))
     return np.sort(rng.choice(len(points), n, replace=False))
+
+
+def point_to_plane_residuals_mm(points: np.ndarray, target: np.ndarray, k: int = 16) -> tuple[np.ndarray, np.ndarray]:
+    """(signed distance to the target's local tangent plane, distance to the nearest target point), both mm.
+
+    The plane distance is what a quality engineer means by "how far off the surface": the point-to-point
+    distance also counts the scanner's sampling spacing (about 1 mm on a large part), which hides a 0.01 mm fit.
+    Normals are the PCA of the k nearest target points around each nearest target point.
+    """
+    import open3d as o3d
+
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(target, dtype=np.float64)))
+    nns.knn_index()
+    idx, d2 = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)), 1)
+    idx, dist = idx.numpy()[:, 0], np.sqrt(d2.numpy()[:, 0])
+    used, inverse = np.unique(idx, return_inverse=True)
+    k = min(k, len(target))
+    nb, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(target[used])), k)
+    P = target[nb.numpy()]
+    P = P - P.mean(axis=1, keepdims=True)
+    _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
+    normals = vecs[:, :, 0][inverse]
+    plane = np.einsum("ij,ij->i", points - target[idx], normals)
+    return plane, dist
 
 
 def _check_cloud(name: str, points) -> np.ndarray:
@@ -156,8 +185,6 @@ def render_preview(
     import matplotlib.pyplot as plt
     from matplotlib import colors as mcolors
 
-    from registration import metrics
-
     config = config or PreviewConfig()
     source = _check_cloud("source", source)
     target = _check_cloud("target", target)
@@ -174,11 +201,20 @@ def render_preview(
     i_tgt = _subsample(target, config.max_points, rng)
     src, tgt = source[i_src], target[i_tgt]
     aligned = se3.apply(T, src)
-    res = residuals[i_src] if residuals is not None else metrics.nearest_distances_mm(aligned, tgt)
+    # Against the full target (up to a cap): the subsample's wider spacing would read as residual.
+    tgt_full = (
+        target
+        if len(target) <= config.max_residual_points
+        else target[_subsample(target, config.max_residual_points, rng)]
+    )
+    plane, dist = point_to_plane_residuals_mm(aligned, tgt_full, config.normal_k)
+    res = np.abs(residuals[i_src]) if residuals is not None else np.abs(plane)
     res = np.where(np.isfinite(res), res, np.nanmax(np.where(np.isfinite(res), res, 0.0)))
     # Source points with no counterpart in the target (partial overlap) would swamp the colour scale: grey.
-    outside_mm = config.outside_mm or max(5.0 * float(np.median(res)), 1e-6)
-    inside = res <= outside_mm
+    outside_mm = config.outside_mm or max(5.0 * float(np.median(dist)), 1e-6)
+    inside = dist <= outside_mm
+    if not inside.any():
+        inside = np.ones(len(res), dtype=bool)
     vmax = config.residual_max_mm or max(float(np.percentile(res[inside], 95)), 1e-6)
     cmap = matplotlib.colormaps[config.colormap]
     norm = mcolors.Normalize(vmin=0.0, vmax=vmax)
@@ -216,10 +252,11 @@ def render_preview(
     )
     axes[2].legend(handles=[outside_handle], loc="upper left", bbox_to_anchor=(0, 0), fontsize=8, frameon=False)
     bar = fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes[2], extend="max", shrink=0.85)
-    bar.set_label("residual (mm)")
+    kind = "residual" if residuals is not None else "point-to-plane residual"
+    bar.set_label(f"{kind} (mm)")
     rms = float(np.sqrt(np.mean(res[inside] ** 2)))
     default_title = (
-        f"residual RMSE {rms:.4f} mm over the overlap ({inside.mean():.0%} of {len(res):,} source points), "
+        f"{kind} RMSE {rms:.4f} mm over the overlap ({inside.mean():.0%} of {len(res):,} source points), "
         f"median {float(np.median(res[inside])):.4f} mm"
     )
     fig.suptitle(title or default_title, fontsize=11)
@@ -244,7 +281,7 @@ def preview_path(archive_path: str | os.PathLike) -> Path:
 def render_archive_preview(
     archive_path: str | os.PathLike, out_png: str | os.PathLike | None = None, config: PreviewConfig | None = None
 ) -> bytes:
-    """The preview of a result archive from what it stores: aligned source with residuals, target, transform."""
+    """The preview of a result archive from what it stores: the aligned source, the target, the transform."""
     from storage import mcap_archive
 
     archive = mcap_archive.read_result_archive(archive_path)
@@ -253,4 +290,5 @@ def render_archive_preview(
     T = archive.result.T_target_source
     # The archive keeps the source aligned; map it back to its own frame for the "before" panel.
     source = se3.apply(se3.invert(T), np.asarray(archive.aligned_source, dtype=np.float64))
-    return render_preview(source, archive.target, T, residuals=archive.residuals, out_png=out_png, config=config)
+    # The archive's residual field is the nearest-point distance; the preview shows point-to-plane (see above).
+    return render_preview(source, archive.target, T, out_png=out_png, config=config)
