@@ -107,7 +107,7 @@ def test_preview_travels_in_the_result_archive_and_renders_from_it(pair, rendere
 def test_point_to_plane_residual_ignores_the_sampling_spacing():
     # A flat target sampled every 1 mm; query points 0.01 mm above it, between the samples.
     g = np.arange(0.0, 50.0, 1.0)
-    target = np.stack(np.meshgrid(g, g, indexing="ij") + [np.zeros((50, 50))], axis=-1).reshape(-1, 3)
+    target = np.stack([*np.meshgrid(g, g, indexing="ij"), np.zeros((50, 50))], axis=-1).reshape(-1, 3)
     rng = np.random.default_rng(0)
     query = np.column_stack([rng.uniform(5, 45, (200, 2)), np.full(200, 0.01)])
     plane, dist = previews.point_to_plane_residuals_mm(query, target)
