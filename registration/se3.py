@@ -37,7 +37,8 @@ def invert(T: np.ndarray) -> np.ndarray:
 def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Map (N, 3) points by T: p' = R p + t."""
     points = np.asarray(points, dtype=np.float64)
-    return points @ T[:3, :3].T + T[:3, 3]
+    # einsum, not `points @ R.T`: a (N,3)x(3,3) BLAS call is several times slower here (OpenBLAS core-type setting).
+    return np.einsum("ij,nj->ni", T[:3, :3], points) + T[:3, 3]
 
 
 def hat(w: np.ndarray) -> np.ndarray:

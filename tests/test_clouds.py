@@ -155,3 +155,14 @@ def test_truncated_pcd(tmp_path, points):
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(InputError, match="t.pcd: (truncated|no points could be read)"):
         clouds.read_points(path)
+
+
+def test_written_files_follow_the_umask(tmp_path, points):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        path = clouds.write_points(tmp_path / "m.ply", points)
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o644
