@@ -14,6 +14,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from flows.config import FlowsConfig
+from registration.pipeline import PipelineConfig
 from registration.synthetic.config import SynthConfig
 from storage.config import StorageConfig
 
@@ -28,6 +29,7 @@ class MedpnetSettings(BaseSettings):
     storage: StorageConfig = Field(default_factory=StorageConfig, description="MCAP archive, catalog, model registry")
     flows: FlowsConfig = Field(default_factory=FlowsConfig, description="Prefect + Ray: nightly, backfill, retraining")
     synth: SynthConfig = Field(default_factory=SynthConfig, description="medpnet synth: parts, scanner, robot")
+    pipeline: PipelineConfig = Field(default_factory=PipelineConfig, description="register: coarse, ICP, NDT, fusion")
 
     @classmethod
     def settings_customise_sources(

@@ -69,11 +69,12 @@ class FusionConfig(Config):
     # epsilon filter
     epsilon_filter: bool = Field(True, description="refine the blend by the residual-driven epsilon filter")
     alpha_offsets: list[float] = Field(default_factory=lambda: [-0.25, -0.1, 0.1, 0.25])
-    n_eval_points: int = Field(4000, ge=100, description="source points the filter's iterations score")
-    n_check_points: int = Field(15000, ge=100, description="source points of the final never-worse check")
+    n_eval_points: int = Field(3000, ge=100, description="source points the filter's iterations score")
+    n_check_points: int = Field(12000, ge=100, description="source points of the final never-worse check")
     max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
-    trunc_spacing: float = Field(1.5, gt=0, description="residual truncation, in target point spacings")
+    plane_k: int = Field(8, ge=1, description="target points of each query's local plane (1: the nearest's normal)")
+    trunc_spacing: float = Field(3.0, gt=0, description="residual truncation, in target point spacings")
     trunc_min_mm: float = Field(0.3, gt=0, description="residual truncation, at least this (mm)")
     plausible_ratio: float = Field(0.95, ge=0, le=1, description="inlier fraction vs the best's to shape the set")
     alpha_iterations: int = Field(4, ge=0, description="self-updating weight steps (the step halves each time)")
@@ -449,6 +450,7 @@ class ResidualSurface:
         self.spacing_mm = float(np.median(np.sqrt(d2[:, -1]))) if len(target) > 1 else 1.0
         self.trunc_mm = max(config.trunc_spacing * self.spacing_mm, config.trunc_min_mm)
         self.plausible_ratio = config.plausible_ratio
+        self.plane_k = min(config.plane_k, len(target))
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
@@ -467,12 +469,26 @@ class ResidualSurface:
         return self._normals[idx]
 
     def residuals(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Point-to-plane residuals r, point distance d, nearest target points y and their normals n."""
-        idx, d2 = self._knn(q, 1)
-        idx = idx[:, 0]
-        y, n = self.points[idx], self.normals(idx)
+        """Residual r to the local target plane, nearest-point distance d, the plane's point y and normal n.
+
+        With plane_k > 1 the plane is fitted to the query's own plane_k nearest target points (through their
+        centroid): it averages the target's noise and moves smoothly with the query, so nearby candidates rank
+        by their alignment rather than by which target point happens to be nearest.
+        """
+        k = self.plane_k
+        idx, d2 = self._knn(q, k)
+        d = np.sqrt(d2[:, 0])
+        if k == 1:
+            i = idx[:, 0]
+            y, n = self.points[i], self.normals(i)
+        else:
+            P = self.points[idx]  # (m, k, 3)
+            y = P.mean(axis=1)
+            P = P - y[:, None, :]
+            _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
+            n = vecs[:, :, 0]
         r = np.einsum("ij,ij->i", q - y, n)
-        return r, np.sqrt(d2[:, 0]), y, n
+        return r, d, y, n
 
     def _truncated(self, r: np.ndarray, d: np.ndarray) -> np.ndarray:
         return np.where(d <= self.trunc_mm, np.minimum(np.abs(r), self.trunc_mm), self.trunc_mm)

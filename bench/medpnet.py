@@ -1,0 +1,290 @@
+"""Table 4: every stage and the whole MEDPNet vs Open3D's FPFH + RANSAC + ICP, clean and noisy; the fusion ablation.
+
+Pairs follow the Table 1 protocol (each Euler angle U[0, 60 deg], translation U[-150, 150] mm per axis) on generated
+die-cast parts. Rows:
+  dcp_v2, efficient_dcp   the coarse network alone (dot-product vs efficient attention), no classical hypothesis
+  icp, ndt, mdr           the fine channels alone from the identity (no coarse stage), mdr = ICP || NDT + fusion
+  medpnet                 the whole pipeline (coarse -> ICP || NDT -> fusion), models loaded once
+  open3d_fpfh_ransac_icp  the peer: FPFH + RANSAC on a voxel grid, then point-to-plane ICP at full resolution
+Errors: rotation RMSE (deg, geodesic), ground-truth point RMSE (mm, on the noise-free source rows), recall
+(rotation <= 1 deg and GT point RMSE <= 1 mm), seconds per pair. The ablation compares, per pair of the medpnet
+run, the fused stage with each channel (GT point RMSE), and the end-to-end time is measured on 200k-point pairs.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from registration import metrics, se3
+
+RECALL_ROT_DEG = 1.0
+RECALL_RMSE_MM = 1.0
+ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better channel
+METHODS = ("dcp_v2", "efficient_dcp", "icp", "ndt", "mdr", "medpnet", "open3d_fpfh_ransac_icp")
+
+
+def _pairs(n: int, noise_mm: float, n_points: int, seed0: int):
+    from registration.synthetic import make_pair
+
+    return [
+        make_pair(
+            seed0 + i,
+            n_points=n_points,
+            noise_mm=noise_mm,
+            rotation="per_axis",
+            max_rotation_deg=60.0,
+            translation="uniform",
+            max_translation_mm=150.0,
+        )
+        for i in range(n)
+    ]
+
+
+def open3d_fpfh_ransac_icp(source: np.ndarray, target: np.ndarray, seed: int = 0) -> np.ndarray:
+    """The peer: Open3D's global pipeline as its tutorial builds it, voxel from the part size, then ICP."""
+    reg = o3d.pipelines.registration
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(source))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target))
+    diag = float(np.linalg.norm(tgt.get_max_bound() - tgt.get_min_bound()))
+    voxel = diag / 60.0
+    feats = []
+    downs = []
+    for pc in (src, tgt):
+        d = pc.voxel_down_sample(voxel)
+        d.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+        feats.append(reg.compute_fpfh_feature(d, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100)))
+        downs.append(d)
+    o3d.utility.random.seed(seed)
+    ransac = reg.registration_ransac_based_on_feature_matching(
+        downs[0],
+        downs[1],
+        feats[0],
+        feats[1],
+        True,
+        1.5 * voxel,
+        reg.TransformationEstimationPointToPoint(False),
+        3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+        reg.RANSACConvergenceCriteria(100000, 0.999),
+    )
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel / 4, max_nn=30))
+    T = ransac.transformation
+    for dist in (2 * voxel, voxel / 2, voxel / 8):
+        T = reg.registration_icp(
+            src, tgt, dist, T, reg.TransformationEstimationPointToPlane(), reg.ICPConvergenceCriteria(max_iteration=30)
+        ).transformation
+    return np.asarray(T)
+
+
+def _errors(pair, T: np.ndarray) -> dict:
+    T_gt = pair.T_target_source
+    pts = pair.clean_source if pair.clean_source is not None else pair.source
+    ok = se3.is_rigid(T, 1e-4)
+    return {
+        "rot_deg": metrics.rotation_error_deg(T, T_gt) if ok else 180.0,
+        "trans_mm": metrics.translation_error_mm(T, T_gt) if ok else float("inf"),
+        "gt_rmse_mm": metrics.gt_point_rmse_mm(pts, T, T_gt) if ok else float("inf"),
+    }
+
+
+def _summarise(rows: list[dict]) -> dict:
+    rot = np.array([r["rot_deg"] for r in rows])
+    gt = np.array([r["gt_rmse_mm"] for r in rows])
+    secs = np.array([r["seconds"] for r in rows])
+    gt_f = np.where(np.isfinite(gt), gt, 1e6)
+    return {
+        "n": len(rows),
+        "rotation_rmse_deg": float(np.sqrt(np.mean(rot**2))),
+        "rotation_median_deg": float(np.median(rot)),
+        "gt_point_rmse_mm": float(np.sqrt(np.mean(gt_f**2))),
+        "gt_point_median_mm": float(np.median(gt_f)),
+        "recall": float(np.mean((rot <= RECALL_ROT_DEG) & (gt_f <= RECALL_RMSE_MM))),
+        "seconds_mean": float(np.mean(secs)),
+        "seconds_max": float(np.max(secs)),
+    }
+
+
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def _coarse_only(pair, config, models, attention: str):
+    """The network alone, as Table 1 runs it: no verification ICP, no FPFH hypothesis, no prior."""
+    model = models.coarse if attention == "efficient" else models.extra.get("dcp_v2")
+    if model is None:
+        return None
+    c = config.coarse
+    return model.predict(
+        pair.source, pair.target, n_points=c.n_points, iterations=c.network_iterations, sampling=c.sampling
+    )
+
+
+def _dcp_v2_model():
+    """A shipped dot-product (DCP-v2) coarse model, if the weights folder has one."""
+    from registration.coarse import load_coarse_model
+    from registration.fusion import WEIGHTS_DIR
+
+    for path in sorted(WEIGHTS_DIR.glob("*.pt")):
+        if path.name.startswith("fusion-"):
+            continue
+        try:
+            model = load_coarse_model(path)
+        except (ValueError, FileNotFoundError):
+            continue
+        if model.attention == "dot":
+            return model
+    return None
+
+
+def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None = None) -> dict:
+    """Run the table and write it to `out` (JSON); quick mode finishes in about two minutes."""
+    from registration.channels import run_channels
+    from registration.fusion import fuse_transforms
+    from registration.pipeline import PipelineConfig, load_models, register
+
+    n_pairs = n_pairs or (3 if quick else 20)
+    n_points = n_points or (8000 if quick else 20000)
+    config = PipelineConfig()
+    models, load_s = _timed(lambda: load_models(config))
+    dcp_v2 = _dcp_v2_model()
+    if dcp_v2 is not None:
+        models.extra["dcp_v2"] = dcp_v2
+
+    conditions = {"clean": 0.0, "noisy": 0.1}
+    table: dict[str, dict] = {}
+    ablation: dict[str, list] = {}
+    per_pair: dict[str, list] = {}
+    for ci, (cond, noise) in enumerate(conditions.items()):
+        pairs = _pairs(n_pairs, noise, n_points, seed0=10_000 * (ci + 1))
+        rows: dict[str, list] = {m: [] for m in METHODS}
+        abl = []
+        for i, pair in enumerate(pairs):
+            src, tgt = pair.source, pair.target
+            res, s = _timed(lambda: register(src, tgt, config, models))  # noqa: B023
+            rows["medpnet"].append({**_errors(pair, res.T_target_source), "seconds": s, "error": res.error})
+            e = {k: _errors(pair, res.stages[k].T_target_source)["gt_rmse_mm"] for k in ("icp", "ndt", "fused")}
+            better = min(e["icp"], e["ndt"])
+            abl.append(
+                {
+                    "pair": i,
+                    "family": pair.family,
+                    "icp_mm": e["icp"],
+                    "ndt_mm": e["ndt"],
+                    "fused_mm": e["fused"],
+                    "fused_minus_better_mm": e["fused"] - better,
+                    "fused_ge_better": bool(e["fused"] <= better + ABLATION_TOL_MM),
+                    "alpha": res.fusion_weights.get("ndt"),
+                    "picked": res.stages["fused"].extra.get("filter", {}).get("picked"),
+                }
+            )
+            for name, attention in (("efficient_dcp", "efficient"), ("dcp_v2", "dot")):
+                T, s = _timed(lambda: _coarse_only(pair, config, models, attention))  # noqa: B023
+                if T is not None:
+                    rows[name].append({**_errors(pair, T), "seconds": s})
+            (icp, ndt), s = _timed(lambda: run_channels(src, tgt, np.eye(4), config.icp, config.ndt))  # noqa: B023
+            rows["icp"].append({**_errors(pair, icp.T_target_source), "seconds": icp.seconds})
+            rows["ndt"].append({**_errors(pair, ndt.T_target_source), "seconds": ndt.seconds})
+            fused, sf = _timed(lambda: fuse_transforms(src, tgt, icp, ndt, config.fusion, models.fusion))  # noqa: B023
+            rows["mdr"].append({**_errors(pair, fused.T_target_source), "seconds": s + sf})
+            T, s = _timed(lambda: open3d_fpfh_ransac_icp(src, tgt))  # noqa: B023
+            rows["open3d_fpfh_ransac_icp"].append({**_errors(pair, T), "seconds": s})
+        table[cond] = {m: _summarise(r) for m, r in rows.items() if r}
+        ablation[cond] = abl
+        per_pair[cond] = {m: r for m, r in rows.items() if r}
+
+    timing = _end_to_end(config, models, n=1 if quick else 3)
+    all_abl = [a for rows in ablation.values() for a in rows]
+    fused_ge = float(np.mean([a["fused_ge_better"] for a in all_abl]))
+    fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))
+    med, peer = table["noisy"]["medpnet"], table["noisy"]["open3d_fpfh_ransac_icp"]
+    medc, peerc = table["clean"]["medpnet"], table["clean"]["open3d_fpfh_ransac_icp"]
+    ratios = {
+        "medpnet_rotation_rmse_clean_deg": medc["rotation_rmse_deg"],
+        "medpnet_rotation_rmse_noisy_deg": med["rotation_rmse_deg"],
+        "medpnet_gt_point_rmse_noisy_mm": med["gt_point_rmse_mm"],
+        "fused_ge_better_channel_fraction": fused_ge,
+        "fused_le_better_channel_strict_fraction": fused_ge_strict,
+        "end_to_end_200k_seconds": timing["seconds_mean"],
+        "peer_time_over_medpnet_clean": peerc["seconds_mean"] / medc["seconds_mean"],
+        "peer_time_over_medpnet_noisy": peer["seconds_mean"] / med["seconds_mean"],
+        "peer_rotation_rmse_over_medpnet_clean": peerc["rotation_rmse_deg"] / max(medc["rotation_rmse_deg"], 1e-9),
+        "peer_rotation_rmse_over_medpnet_noisy": peer["rotation_rmse_deg"] / max(med["rotation_rmse_deg"], 1e-9),
+        "medpnet_recall_minus_peer_clean": medc["recall"] - peerc["recall"],
+        "medpnet_recall_minus_peer_noisy": med["recall"] - peer["recall"],
+    }
+    targets = {
+        "rotation_rmse_clean_le_0.1deg": medc["rotation_rmse_deg"] <= 0.1,
+        "rotation_rmse_noisy_le_0.2deg": med["rotation_rmse_deg"] <= 0.2,
+        "gt_point_rmse_noisy_le_0.05mm": med["gt_point_rmse_mm"] <= 0.05,
+        "fused_ge_better_ge_95pct": fused_ge >= 0.95,
+        "end_to_end_200k_le_2s": timing["seconds_mean"] <= 2.0,
+        "recall_and_accuracy_ge_peer_in_less_time": all(
+            t["medpnet"]["recall"] >= t["open3d_fpfh_ransac_icp"]["recall"]
+            and t["medpnet"]["rotation_rmse_deg"] <= t["open3d_fpfh_ransac_icp"]["rotation_rmse_deg"]
+            and t["medpnet"]["seconds_mean"] < t["open3d_fpfh_ransac_icp"]["seconds_mean"]
+            for t in table.values()
+        ),
+    }
+    result = {
+        "bench": "medpnet",
+        "quick": quick,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": {"cpus": _cpus(), "platform": platform.platform()},
+        "protocol": {
+            "pairs_per_condition": n_pairs,
+            "points_per_view": n_points,
+            "rotation": "per_axis U[0, 60] deg",
+            "translation": "U[-150, 150] mm per axis",
+            "noise_mm": conditions,
+            "recall": f"rotation <= {RECALL_ROT_DEG} deg and GT point RMSE <= {RECALL_RMSE_MM} mm",
+            "ablation_tolerance_mm": ABLATION_TOL_MM,
+            "channels_alone_init": "identity",
+        },
+        "model_versions": models.versions,
+        "model_load_seconds": load_s,
+        "config_fingerprint": config.fingerprint(),
+        "table4": table,
+        "ablation": {"fused_ge_better_fraction": fused_ge, "strict_fraction": fused_ge_strict, "pairs": ablation},
+        "end_to_end_200k": timing,
+        "ratios": ratios,
+        "targets": targets,
+        "per_pair": per_pair,
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    return result
+
+
+def _end_to_end(config, models, n: int) -> dict:
+    """Whole-pipeline seconds on 200k-point pairs with the models loaded (the issue's 2 s target)."""
+    from registration.pipeline import register
+
+    rows = []
+    for i in range(n):
+        pair = _pairs(1, 0.1, 200_000, seed0=90_000 + i)[0]
+        res, s = _timed(lambda: register(pair.source, pair.target, config, models))  # noqa: B023
+        rows.append(
+            {
+                **_errors(pair, res.T_target_source),
+                "seconds": s,
+                "stage_seconds": {k: v.seconds for k, v in res.stages.items()},
+                "points": [len(pair.source), len(pair.target)],
+            }
+        )
+    return {"pairs": rows, "seconds_mean": float(np.mean([r["seconds"] for r in rows]))}
+
+
+def _cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 0)

@@ -1,0 +1,222 @@
+"""`medpnet register SOURCE TARGET` and `medpnet register --pairs pairs.json`: the whole MEDPNet pipeline.
+
+Bad input (missing, corrupt, empty or NaN file, clouds that do not overlap) prints one line naming the file
+on stderr and exits non-zero; `--debug` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+EXIT_FAILED = 1  # a pair did not register (bad input, no overlap)
+EXIT_USAGE = 2  # the command line, the config or the pairs file is wrong
+
+
+class _Fail(Exception):
+    """A failure already phrased for the user."""
+
+    def __init__(self, message: str, code: int = EXIT_FAILED):
+        super().__init__(message)
+        self.code = code
+
+
+def _load_target(path: Path):
+    from storage import clouds
+
+    return clouds.read_mesh(path) if clouds.is_mesh_file(path) else clouds.read_points(path)
+
+
+def _read_inputs(source_path: Path, target_path: Path):
+    """Both files as arrays (a mesh target as a Mesh); a problem comes back as _Fail naming the file."""
+    from storage import clouds
+
+    try:
+        return clouds.read_points(source_path), _load_target(target_path)
+    except clouds.InputError as e:
+        raise _Fail(str(e)) from None
+
+
+def _register_files(source_path: Path, target_path: Path, config, models, inputs=None):
+    """Read both files (unless `inputs` has them) and register them; problems come back as _Fail."""
+    from registration.pipeline import register
+
+    source, target = inputs if inputs is not None else _read_inputs(source_path, target_path)
+    try:
+        result = register(source, target, config, models)
+    except ValueError as e:
+        # The pipeline names "source" or "target": say which file that is.
+        msg = str(e)
+        which = target_path if msg.startswith("target") else source_path
+        raise _Fail(f"{which}: {msg}") from None
+    return result, source, target
+
+
+def _write_json(path: Path, data) -> None:
+    from storage.clouds import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def _summary(name: str, result) -> str:
+    from registration import se3
+
+    T = result.T_target_source
+    shift = float((T[:3, 3] ** 2).sum() ** 0.5)
+    stages = "  ".join(
+        f"{k} {s.fitness:.2f}/{s.rmse_mm:.3f}mm/{s.seconds:.2f}s" for k, s in result.stages.items() if k != "fused"
+    )
+    w = result.fusion_weights
+    return (
+        f"{name}: fitness {result.fitness:.3f}, rmse {result.rmse_mm:.4f} mm, {result.seconds:.2f} s; "
+        f"rotation {se3.rotation_angle_deg(T[:3, :3]):.3f} deg, translation {shift:.3f} mm; "
+        f"weights icp {w.get('icp', float('nan')):.2f} / ndt {w.get('ndt', float('nan')):.2f}\n"
+        f"  stages (fitness/rmse/time): {stages}"
+    )
+
+
+def _settings(config_path: Path | None):
+    from medpnet.settings import load_settings
+
+    try:
+        return load_settings(config_path)
+    except Exception as e:  # YAML syntax, validation, missing file: one line naming the file
+        raise _Fail(f"{config_path}: bad config ({' '.join(str(e).split())[:400]})", EXIT_USAGE) from None
+
+
+def _models(pipeline_config):
+    from registration.pipeline import load_models
+
+    try:
+        return load_models(pipeline_config)
+    except (FileNotFoundError, ValueError) as e:
+        raise _Fail(str(e), EXIT_USAGE) from None
+
+
+def _read_pairs(path: Path) -> list[dict]:
+    try:
+        pairs = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise _Fail(f"{path}: no such pairs file", EXIT_USAGE) from None
+    except (OSError, ValueError) as e:
+        raise _Fail(f"{path}: not a readable JSON pairs file ({e})", EXIT_USAGE) from None
+    if not isinstance(pairs, list) or not all(
+        isinstance(p, dict) and {"id", "source", "target"} <= set(p) for p in pairs
+    ):
+        raise _Fail(f'{path}: expected a JSON list of {{"id", "source", "target"}} objects', EXIT_USAGE)
+    ids = [str(p["id"]) for p in pairs]
+    if len(set(ids)) != len(ids):
+        raise _Fail(f"{path}: pair ids must be unique", EXIT_USAGE)
+    return pairs
+
+
+def _run_pairs(pairs_path: Path, out: Path, settings, quiet: bool, debug: bool) -> int:
+    from medpnet.progress import track
+
+    pairs = _read_pairs(pairs_path)
+    models = _models(settings.pipeline)
+    base = pairs_path.resolve().parent
+    rows, failed = [], 0
+    for pair in track(pairs, "registering", quiet=quiet):
+        pid = str(pair["id"])
+        src, tgt = (Path(pair[k]) if Path(pair[k]).is_absolute() else base / pair[k] for k in ("source", "target"))
+        try:
+            result, _, _ = _register_files(src, tgt, settings.pipeline, models)
+        except _Fail as e:
+            rows.append({"id": pid, "error": str(e)})
+            failed += 1
+            continue
+        except Exception as e:  # one pair's bug must not lose the others' results
+            if debug:
+                raise
+            rows.append({"id": pid, "error": f"{type(e).__name__}: {e}"})
+            failed += 1
+            continue
+        row = {"id": pid, **result.to_json()}
+        if result.error:
+            row["error"] = f"{src} -> {tgt}: {result.error}"
+            failed += 1
+        rows.append(row)
+    _write_json(out, rows)
+    for row in rows:
+        if row.get("error"):
+            typer.echo(f"error: pair {row['id']}: {row['error']}", err=True)
+    typer.echo(f"registered {len(rows) - failed} of {len(rows)} pairs; wrote {out}")
+    return EXIT_FAILED if failed else 0
+
+
+def register_command(
+    source: Path | None = typer.Argument(None, help="Source scan (PLY/PCD/XYZ/NPY...)."),
+    target: Path | None = typer.Argument(None, help="Target scan, or a CAD mesh (STL/OBJ/PLY with faces)."),
+    out: Path | None = typer.Option(None, "--out", help="Write the result JSON here (a list with --pairs)."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="YAML from `medpnet config dump`."),
+    archive: Path | None = typer.Option(None, "--archive", help="Also write an MCAP archive of the result."),
+    pairs: Path | None = typer.Option(None, "--pairs", help='JSON list of {"id", "source", "target"}.'),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+):
+    """Register SOURCE to TARGET (coarse -> ICP || NDT -> fusion) and print the transform that maps source to target."""
+    try:
+        code = _main(source, target, out, config, archive, pairs, quiet, debug)
+    except _Fail as e:
+        if debug:
+            raise
+        typer.echo(f"error: {e}", err=True)
+        code = e.code
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:
+        if debug:
+            raise
+        typer.echo(f"error: {type(e).__name__}: {e} (rerun with --debug for the traceback)", err=True)
+        code = EXIT_FAILED
+    if code:
+        raise typer.Exit(code)
+
+
+def _main(source, target, out, config, archive, pairs, quiet, debug) -> int:
+    if pairs is not None:
+        if source is not None or target is not None:
+            raise _Fail("give either SOURCE TARGET or --pairs, not both", EXIT_USAGE)
+        if out is None:
+            raise _Fail("--pairs needs --out FILE.json", EXIT_USAGE)
+        if archive is not None:
+            raise _Fail("--archive is for one pair; the nightly flow archives batches", EXIT_USAGE)
+        return _run_pairs(pairs, out, _settings(config), quiet, debug)
+    if source is None or target is None:
+        raise _Fail("give SOURCE and TARGET (or --pairs FILE.json)", EXIT_USAGE)
+    settings = _settings(config)
+    inputs = _read_inputs(source, target)  # before loading models: a bad file fails in milliseconds
+    models = _models(settings.pipeline)
+    result, src_pts, tgt_pts = _register_files(source, target, settings.pipeline, models, inputs)
+    data = result.to_json()
+    if out is not None:
+        _write_json(out, data)
+    if archive is not None:
+        from storage.mcap_archive import write_result_archive
+
+        tgt_arr = tgt_pts if not hasattr(tgt_pts, "vertices") else tgt_pts.vertices
+        write_result_archive(
+            archive,
+            result,
+            src_pts,
+            tgt_arr,
+            config_json=settings.pipeline.model_dump(mode="json"),
+            pair={"source": str(source), "target": str(target)},
+        )
+    typer.echo(_summary(f"{source} -> {target}", result))
+    if out is not None:
+        typer.echo(f"wrote {out}")
+    if archive is not None:
+        typer.echo(f"wrote {archive}")
+    if result.error:
+        typer.echo(f"error: {source} -> {target}: {result.error}", err=True)
+        return EXIT_FAILED
+    return 0
+
+
+def register(app: typer.Typer) -> None:
+    app.command("register")(register_command)

@@ -1,0 +1,182 @@
+"""The whole MEDPNet pipeline for one pair: coarse (Efficient DCP) -> ICP || NDT (MDR) -> fusion (MLP + epsilon).
+
+`register` never raises for a bad *pair* (no overlap, a stage that diverged): it returns a result with
+`error` set and `converged` False on the fused stage. It raises ValueError for bad *input* (empty, NaN,
+wrong shape), naming which cloud, before any stage runs.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from pydantic import Field
+
+from registration import se3
+from registration.channels import run_channels
+from registration.coarse import CoarseConfig, coarse_align, load_coarse_model
+from registration.config import Config
+from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model
+from registration.icp import ICPConfig
+from registration.ndt import NDTConfig
+from registration.results import RegistrationResult, StageResult
+
+
+class PipelineConfig(Config):
+    """Every stage's section, plus what the pipeline itself decides (mesh targets, when a result is trusted)."""
+
+    coarse: CoarseConfig = Field(default_factory=CoarseConfig)
+    icp: ICPConfig = Field(default_factory=ICPConfig)
+    ndt: NDTConfig = Field(default_factory=NDTConfig)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    parallel: bool = Field(True, description="run the ICP and NDT channels in parallel threads")
+    min_points: int = Field(50, ge=3, description="fewer points in a cloud than this is bad input")
+    min_fitness: float = Field(
+        0.15, ge=0, le=1, description="fused inlier fraction below this: no overlap, the pair fails"
+    )
+    mesh_spacing_factor: float = Field(0.7, gt=0, description="mesh target sampled at this x the source spacing")
+    mesh_max_points: int = Field(400_000, ge=1000, description="cap on the points sampled from a mesh target")
+    mesh_min_points: int = Field(5_000, ge=100)
+
+
+@dataclass
+class Models:
+    """The loaded models, once per process: the coarse network and the fusion MLP."""
+
+    coarse: object | None
+    fusion: FusionModel | None
+    extra: dict = field(default_factory=dict)  # other loaded models, e.g. a DCP-v2 for the ablation
+
+    @property
+    def versions(self) -> dict[str, str]:
+        out = {}
+        if self.coarse is not None:
+            out["coarse"] = str(getattr(self.coarse, "version", "unknown"))
+        if self.fusion is not None:
+            out["fusion"] = self.fusion.version
+        return out
+
+
+def load_models(config: PipelineConfig | None = None) -> Models:
+    """Load the coarse and fusion models named by the config (the shipped ones by default)."""
+    config = config or PipelineConfig()
+    coarse = load_coarse_model(config.coarse.model_path) if config.coarse.use_network else None
+    fusion = load_fusion_model(config.fusion.model_path) if config.fusion.use_model else None
+    return Models(coarse=coarse, fusion=fusion)
+
+
+def check_cloud(points, name: str, min_points: int = 50) -> np.ndarray:
+    """(N, 3) finite float64 with enough points, or a ValueError naming the cloud."""
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: not a numeric point array ({e})") from None
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
+    if len(arr) == 0:
+        raise ValueError(f"{name}: the cloud is empty")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} of {len(arr)} points have NaN or infinite coordinates")
+    if len(arr) < min_points:
+        raise ValueError(f"{name}: only {len(arr)} points, at least {min_points} are needed to register")
+    return arr
+
+
+def point_spacing_mm(points: np.ndarray, n_probe: int = 2000, seed: int = 0) -> float:
+    """Median nearest-neighbour distance (mm), estimated on a sample of the points."""
+    points = np.asarray(points, dtype=np.float64)
+    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+    nns.knn_index()
+    rng = np.random.default_rng(seed)
+    probe = points[rng.choice(len(points), min(n_probe, len(points)), replace=False)]
+    _, d2 = nns.knn_search(o3d.core.Tensor(probe), 2)
+    return float(np.median(np.sqrt(d2.numpy()[:, 1])))
+
+
+def sample_mesh(
+    vertices: np.ndarray, triangles: np.ndarray, spacing_mm: float, config: PipelineConfig | None = None
+) -> np.ndarray:
+    """Points on a CAD mesh at about `spacing_mm` apart (uniform by area), so a scan can register to its model."""
+    config = config or PipelineConfig()
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(vertices, dtype=np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(triangles, dtype=np.int32)),
+    )
+    spacing = max(spacing_mm * config.mesh_spacing_factor, 1e-6)
+    n = int(np.clip(mesh.get_surface_area() / spacing**2, config.mesh_min_points, config.mesh_max_points))
+    o3d.utility.random.seed(config.fusion.seed)
+    return np.asarray(mesh.sample_points_uniformly(n).points)
+
+
+def _is_mesh(target) -> bool:
+    return hasattr(target, "vertices") and hasattr(target, "triangles")
+
+
+def register(
+    source: np.ndarray,
+    target,
+    config: PipelineConfig | None = None,
+    models: Models | None = None,
+    prior_T_target_source: np.ndarray | None = None,
+) -> RegistrationResult:
+    """Register source to target (points, or a mesh with .vertices/.triangles): coarse, ICP || NDT, fusion."""
+    t0 = time.perf_counter()
+    config = config or PipelineConfig()
+    source = check_cloud(source, "source", config.min_points)
+    if _is_mesh(target):
+        check_cloud(target.vertices, "target mesh", 3)
+        target = sample_mesh(target.vertices, target.triangles, point_spacing_mm(source), config)
+    target = check_cloud(target, "target", config.min_points)
+    if prior_T_target_source is not None and not se3.is_rigid(prior_T_target_source, 1e-4):
+        raise ValueError("prior_T_target_source: not a finite rigid 4x4 transform")
+    models = models or load_models(config)
+
+    coarse = coarse_align(
+        source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source
+    )
+    icp, ndt = run_channels(
+        source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt, parallel=config.parallel
+    )
+    fused = fuse_transforms(source, target, icp, ndt, config.fusion, model=models.fusion)
+
+    error = None
+    if not fused.converged or fused.fitness < config.min_fitness:
+        fused.converged = False
+        error = (
+            f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (inlier fraction within "
+            f"{fused.extra.get('trunc_mm', float('nan')):.2f} mm; need >= {config.min_fitness}), "
+            f"coarse fitness {coarse.fitness:.3f}: the clouds may not overlap"
+        )
+    weights = dict(fused.extra.get("weights", {}))
+    flt = fused.extra.get("filter", {})
+    if "epsilon_trans_mm" in flt:
+        weights["epsilon_rot_deg"] = flt["epsilon_rot_deg"]
+        weights["epsilon_trans_mm"] = flt["epsilon_trans_mm"]
+    return RegistrationResult(
+        T_target_source=fused.T_target_source,
+        fitness=fused.fitness,
+        rmse_mm=fused.rmse_mm,
+        seconds=time.perf_counter() - t0,
+        stages={"coarse": coarse, "icp": icp, "ndt": ndt, "fused": fused},
+        fusion_weights=weights,
+        model_versions=models.versions,
+        config_fingerprint=config.fingerprint(),
+        error=error,
+    )
+
+
+def failed_result(message: str, config: PipelineConfig | None = None) -> RegistrationResult:
+    """A result for a pair that could not run at all (bad input): identity, no stages, the error set."""
+    stage = StageResult("fused", np.eye(4), message=message)
+    return RegistrationResult(
+        T_target_source=np.eye(4),
+        fitness=0.0,
+        rmse_mm=float("inf"),
+        seconds=0.0,
+        stages={"fused": stage},
+        config_fingerprint=(config or PipelineConfig()).fingerprint(),
+        error=message,
+    )

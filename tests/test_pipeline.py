@@ -1,0 +1,84 @@
+"""The whole pipeline on generated pairs: ground truth recovered end to end, a CAD-mesh target, bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from registration import metrics, se3
+from registration.pipeline import PipelineConfig, load_models, register
+from registration.results import STAGES, RegistrationResult
+from registration.synthetic import ScannerConfig, make_pair, make_part, scan_views
+
+
+@pytest.fixture(scope="module")
+def config():
+    from registration.coarse.model import shipped_weights_path
+
+    if not shipped_weights_path().is_file():  # until the coarse weights ship: FPFH + RANSAC hypotheses only
+        return PipelineConfig(coarse={"use_network": False})
+    return PipelineConfig()
+
+
+@pytest.fixture(scope="module")
+def models(config):
+    return load_models(config)
+
+
+def _gt_rmse(pair, T):
+    pts = pair.clean_source if pair.clean_source is not None else pair.source
+    return metrics.gt_point_rmse_mm(pts, T, pair.T_target_source)
+
+
+@pytest.mark.parametrize("seed,noise", [(11, 0.0), (12, 0.1)])
+def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
+    # Table 1 protocol: up to 60 deg per axis and 150 mm per axis off.
+    pair = make_pair(seed, n_points=6000, noise_mm=noise, max_rotation_deg=60.0, max_translation_mm=150.0)
+    res = register(pair.source, pair.target, config, models)
+    assert res.error is None, res.error
+    assert set(res.stages) == set(STAGES)
+    assert metrics.rotation_error_deg(res.T_target_source, pair.T_target_source) < (0.1 if noise == 0 else 0.2)
+    assert _gt_rmse(pair, res.T_target_source) < (0.05 if noise == 0 else 0.1)
+    assert se3.is_rigid(res.T_target_source)
+    w = res.fusion_weights
+    assert abs(w["icp"] + w["ndt"] - 1) < 1e-9 and 0 <= w["ndt"] <= 1
+    assert "fusion" in res.model_versions and ("coarse" in res.model_versions) == config.coarse.use_network
+    assert res.config_fingerprint == config.fingerprint() and res.seconds > 0
+    back = RegistrationResult.from_json(res.to_json())
+    np.testing.assert_allclose(back.T_target_source, res.T_target_source)
+
+
+def test_scan_registers_to_its_cad_mesh(config, models):
+    part = make_part("gearbox_housing", seed=5)
+    rng = np.random.default_rng(5)
+    view = scan_views(part, 1, ScannerConfig(n_points=6000, noise_mm=0.0, outlier_fraction=0.0), rng)[0]
+    res = register(view.points, part, config, models)  # the mesh is sampled: the scan lands on its nominal model
+    assert res.error is None, res.error
+    T_gt = view.T_world_sensor
+    assert metrics.rotation_error_deg(res.T_target_source, T_gt) < 0.1
+    assert metrics.gt_point_rmse_mm(view.points, res.T_target_source, T_gt) < 0.1
+
+
+@pytest.mark.parametrize(
+    "which,cloud,match",
+    [
+        ("source", np.zeros((0, 3)), "source: the cloud is empty"),
+        ("target", np.full((100, 3), np.nan), "target: 100 of 100 points have NaN"),
+        ("source", np.zeros((10, 2)), r"source: expected an \(N, 3\)"),
+    ],
+)
+def test_bad_input_names_the_cloud(config, models, which, cloud, match):
+    good = np.random.default_rng(0).normal(size=(500, 3))
+    args = (cloud, good) if which == "source" else (good, cloud)
+    with pytest.raises(ValueError, match=match):
+        register(*args, config, models)
+
+
+def test_no_overlap_is_an_error_not_a_confident_answer(config, models):
+    pair = make_pair(3, n_points=4000)
+    rng = np.random.default_rng(1)
+    lo, hi = pair.target.min(axis=0), pair.target.max(axis=0)
+    blob = rng.uniform(lo, hi, size=(3000, 3)) + 5000.0  # a volume of stray points, no surface in common
+    res = register(blob, pair.target, config, models)
+    assert res.error is not None and "overlap" in res.error
+    assert not res.stages["fused"].converged
