@@ -8,7 +8,7 @@ SYSSTAMP := /var/lib/medpnet-sysdeps
 SYS_PKGS := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers
 WORKDIR ?= medpnet-demo
 
-.PHONY: setup sysdeps demo test lint bench-quick report clean
+.PHONY: setup sysdeps demo test lint bench-quick bench-deps report clean
 
 setup: sysdeps $(STAMP)
 
@@ -48,6 +48,14 @@ report: setup
 bench-quick: setup
 	mkdir -p out/bench
 	$(BIN)/medpnet bench fine --quick --out out/bench/fine.json
+
+# PCL's pcl_ndt3d and pcl_icp, peers of `medpnet bench fine` only (314 MB): not part of setup or CI.
+# Without them the benchmark skips the PCL rows and says so in its JSON.
+bench-deps:
+	@if ! command -v pcl_ndt3d >/dev/null 2>&1 || ! command -v pcl_icp >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq pcl-tools >/dev/null; \
+	fi
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
