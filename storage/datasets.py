@@ -178,3 +178,88 @@ def write_inbox_part(inbox: str | os.PathLike, day: date | str, sp: SynthPart, s
         _write_json(d / f"view-{k}.pose.json", pose)
     _write_json(d / "truth.json", {"T_world_sensor": [se3.as_list(v.view.T_world_sensor) for v in sp.views]})
     return d
+
+
+# --- the contact sheet: every family rendered offscreen ------------------------------------------------------
+
+
+def _render_tiles(items, width: int, height: int) -> list[np.ndarray]:
+    """Render (kind, geometry arrays) items with one Open3D offscreen renderer; RGB uint8 images."""
+    import open3d as o3d
+    from open3d.visualization import rendering
+
+    r = rendering.OffscreenRenderer(width, height)
+    r.scene.set_background([1.0, 1.0, 1.0, 1.0])
+    r.scene.view.set_post_processing(False)  # no tone mapping: true colours, and a cheaper frame on llvmpipe
+    r.scene.scene.set_sun_light([-0.4, 0.5, -0.8], [1.0, 1.0, 1.0], 90000)
+    r.scene.scene.enable_sun_light(True)
+    images = []
+    for kind, data in items:
+        r.scene.clear_geometry()
+        mat = rendering.MaterialRecord()
+        if kind == "mesh":
+            vertices, triangles = data
+            geom = o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles.astype(np.int32))
+            )
+            geom.compute_vertex_normals()
+            geom.paint_uniform_color([0.62, 0.64, 0.68])  # cast aluminium
+            mat.shader = "defaultLit"
+            mat.base_metallic, mat.base_roughness = 0.3, 0.55
+            pts = vertices
+        else:
+            pts, colors = data
+            geom = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+            geom.colors = o3d.utility.Vector3dVector(colors)
+            mat.shader = "defaultUnlit"
+            mat.point_size = 1.5
+        r.scene.add_geometry("g", geom, mat)
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+        eye = centre + radius * 2.6 * np.array([1.0, -1.25, 0.95]) / np.linalg.norm([1.0, -1.25, 0.95])
+        r.setup_camera(40.0, centre.astype(np.float32), eye.astype(np.float32), np.array([0, 0, 1], np.float32))
+        images.append(np.asarray(r.render_to_image()).copy())
+    del r
+    return images
+
+
+def render_contact_sheet(path: str | os.PathLike, seeds: int = 1, first_seed: int = 0, tile_px=(420, 320)) -> Path:
+    """PNG of every family: `seeds` rows of meshes, then one row of a simulated scan of the first part."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from registration.synthetic import FAMILIES, ScannerConfig, make_part, scan_views
+
+    items, titles = [], []
+    for row in range(seeds):
+        for fam in FAMILIES:
+            part = make_part(fam, first_seed + row)
+            items.append(("mesh", (part.vertices, part.triangles)))
+            p = part.params
+            titles.append(f"{fam}  seed {first_seed + row}\n{p['size_mm']:.0f} mm, genus {p['genus']}")
+    for fam in FAMILIES:
+        part = make_part(fam, first_seed)
+        view = scan_views(part, 1, ScannerConfig(n_points=40_000, noise_mm=0.05), np.random.default_rng(0))[0]
+        world = se3.apply(view.T_world_sensor, view.points)
+        rng_mm = np.linalg.norm(view.points, axis=1)
+        shade = (rng_mm - rng_mm.min()) / max(np.ptp(rng_mm), 1e-9)
+        colors = plt.get_cmap("viridis")(shade)[:, :3]
+        items.append(("cloud", (world, colors)))
+        titles.append(f"{fam}: one scan\n{len(view.points)} points, coloured by range")
+    images = _render_tiles(items, *tile_px)
+    cols = len(FAMILIES)
+    rows = len(images) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(cols * tile_px[0] / 100, rows * tile_px[1] / 100 + 0.6), dpi=100)
+    for ax, img, title in zip(np.atleast_1d(axes).ravel(), images, titles, strict=True):
+        ax.imshow(img)
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.suptitle("medpnet synthetic die-cast families (manifold3d CSG) and simulated laser scans", fontsize=12)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path

@@ -11,6 +11,7 @@ from registration import metrics, se3
 from registration.synthetic import (
     FAMILIES,
     PairConfig,
+    PartScanner,
     ScannerConfig,
     make_pair,
     make_part,
@@ -168,3 +169,24 @@ def test_cli_writes_a_dataset_that_reads_back(tmp_path):
         for v in e["views"]:
             rel = Path(v["file"]).relative_to(out)
             assert (again / rel).read_bytes() == Path(v["file"]).read_bytes()
+
+
+def test_scanner_effects():
+    part = make_part("manifold", 2, size_mm=200.0)
+    cfg = ScannerConfig(n_points=4000, grazing_start_deg=30.0, grazing_end_deg=31.0, clumps=3, clump_points=25)
+    (view,) = scan_views(part, 1, cfg, np.random.default_rng(1))
+    surface = ~view.outlier
+    assert view.outlier.sum() == 75
+    # No return survives past the grazing cut-off: incidence from the true normals and the beam.
+    beams = view.clean_points[surface] / np.linalg.norm(view.clean_points[surface], axis=1, keepdims=True)
+    incidence = np.degrees(np.arccos(np.abs(np.sum(beams * view.normals[surface], axis=1))))
+    assert incidence.max() <= 31.0 + 1e-6
+    # Erasure leaves holes: the same pose scanned again covers the first scan, unless regions were erased.
+    dense = ScannerConfig(n_points=20000)
+    full = PartScanner(part, dense, np.random.default_rng(2))
+    T = full.random_pose(np.random.default_rng(3))
+    erased = PartScanner(part, dense.model_copy(update={"erasure_regions": 3}), np.random.default_rng(2))
+    a, b = full.scan(T, np.random.default_rng(4)).points, full.scan(T, np.random.default_rng(5)).points
+    c = erased.scan(T, np.random.default_rng(4)).points
+    assert overlap_fraction(a, b) > 0.99
+    assert overlap_fraction(a, c) < 0.97

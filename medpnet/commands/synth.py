@@ -109,7 +109,7 @@ def generate(out: Path, cfg, inbox_day, workers: int = 1, quiet: bool = False) -
 @synth_app.command("contact-sheet")
 def contact_sheet(
     out: Path = typer.Option(Path("docs/families.png"), "--out", help="PNG to write."),
-    seeds: int = typer.Option(2, "--seeds", help="Parts per family (rows)."),
+    seeds: int = typer.Option(1, "--seeds", help="Mesh rows (parts per family)."),
     seed: int = typer.Option(0, "--seed", help="First part seed."),
 ):
     """Render every family (meshes and one simulated scan each) offscreen into one PNG."""

@@ -5,8 +5,11 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-# Overlap is measured on at most this many points a cloud (evenly strided): it is a statistic, not a registration.
-_OVERLAP_POINTS = 20_000
+# Overlap is a statistic, not a registration: the target is strided to at most 50k points and the fraction is
+# estimated from 5k evenly strided source points (standard error under 0.5 %).
+_TARGET_POINTS = 50_000
+_SOURCE_POINTS = 5_000
+_SPACING_SAMPLES = 1_000
 
 
 def _strided(points: np.ndarray, n: int) -> np.ndarray:
@@ -19,21 +22,32 @@ def _pcd(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
+def _spacing(pcd: o3d.geometry.PointCloud, tree: o3d.geometry.KDTreeFlann) -> float:
+    pts = np.asarray(pcd.points)
+    if len(pts) < 2:
+        return float("inf")
+    d = []
+    for p in _strided(pts, _SPACING_SAMPLES):
+        _, _, d2 = tree.search_knn_vector_3d(p, 2)  # the first neighbour is the point itself
+        d.append(d2[1])
+    return float(np.sqrt(np.median(d)))
+
+
 def point_spacing_mm(points: np.ndarray) -> float:
-    """Median nearest-neighbour distance: the scan's sampling pitch."""
-    d = np.asarray(_pcd(points).compute_nearest_neighbor_distance())
-    return float(np.median(d)) if len(d) else float("inf")
+    """Median nearest-neighbour distance (over up to 1000 evenly strided points): the scan's sampling pitch."""
+    pcd = _pcd(points)
+    return _spacing(pcd, o3d.geometry.KDTreeFlann(pcd))
 
 
 def overlap_fraction(source_in_target: np.ndarray, target: np.ndarray, spacings: float = 2.0) -> float:
     """Fraction of source points (already in the target frame) within `spacings` point spacings of the target.
 
-    Both clouds are evenly strided down to 20k points first; the spacing is measured on the strided target, so
-    the threshold follows the density that is actually compared.
+    The spacing is the target's median nearest-neighbour distance, measured on the (strided) target that is
+    compared, so the threshold follows its density.
     """
     if len(source_in_target) == 0 or len(target) == 0:
         return 0.0
-    src, tgt = _strided(source_in_target, _OVERLAP_POINTS), _strided(target, _OVERLAP_POINTS)
-    radius = spacings * point_spacing_mm(tgt)
-    d = np.asarray(_pcd(src).compute_point_cloud_distance(_pcd(tgt)))
+    tgt = _pcd(_strided(target, _TARGET_POINTS))
+    radius = spacings * _spacing(tgt, o3d.geometry.KDTreeFlann(tgt))
+    d = np.asarray(_pcd(_strided(source_in_target, _SOURCE_POINTS)).compute_point_cloud_distance(tgt))
     return float(np.mean(d <= radius))
