@@ -41,11 +41,15 @@ class RunSpec(BaseModel):
         return PairKey.make(ref.source_hash, ref.target_hash, self.config_fingerprint, self.model_versions)
 
 
+class BadScan(ValueError):
+    """A scan that cannot be used, with the file named. Picklable (one message argument), so it crosses Ray."""
+
+
 def _not_bad_input(task, task_run, state) -> bool:
     """Retry transient errors only: a corrupt or missing scan fails the same way every time."""
     try:
         state.result()
-    except InputError:
+    except (InputError, BadScan):
         return False
     except Exception:
         return True
@@ -89,11 +93,15 @@ def pipeline_for(spec: RunSpec):
 @stage_task("load-pair")
 def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData:
     """Read both scans of the pair (InputError names a bad file) and check them as the pipeline does."""
-    pair = load_pair(ref)
+    try:
+        pair = load_pair(ref)
+    except InputError as e:
+        # storage's InputError does not survive pickling (two-argument __init__): send its message instead.
+        raise BadScan(str(e)) from None
     min_points = int(spec.pipeline_config.get("min_points", 3))
     for path, points in ((ref.source_path, pair.source), (ref.target_path, pair.target)):
         if len(points) < min_points:
-            raise InputError(path, f"only {len(points)} points, at least {min_points} are needed to register")
+            raise BadScan(f"{path}: only {len(points)} points, at least {min_points} are needed to register")
     return pair
 
 
@@ -205,7 +213,10 @@ def archive_task(
     config, _ = pipeline_for(spec)
     if not fused.converged or fused.fitness < config.min_fitness:
         # As registration.pipeline.register decides: archived for inspection, but the pair failed.
-        result.error = f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (need >= {config.min_fitness})"
+        result.error = (
+            f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (need >= {config.min_fitness}); "
+            f"{fused.message}"
+        )
     stats = pair_metrics(pair, result)
     stats["T_target_source"] = se3.as_list(result.T_target_source)
     if result.error:

@@ -140,13 +140,13 @@ def demo(
     table = Table(title=f"medpnet nightly {day}: {summary['done']} done, {summary['skipped']} skipped, "
                   f"{summary['failed']} failed, {summary['wall_seconds']:.1f} s")  # fmt: skip
     for col in ("pair", "status", "rot err (deg)", "trans err (mm)", "GT RMSE (mm)", "residual (mm)", "s"):
-        table.add_column(col, justify="left" if col in ("pair", "status") else "right")
+        table.add_column(col, justify="left" if col in ("pair", "status") else "right", no_wrap=col == "pair")
     for r in rows:
         m = r.metrics or {}
         fmt = lambda k, d=4, m=m: "-" if m.get(k) is None else f"{m[k]:.{d}f}"  # noqa: E731
-        status = r.status if r.pair_id not in summary["skipped_reasons"] else f"{r.status} (skipped)"
+        status = "skipped" if r.pair_id in summary["skipped_reasons"] else r.status
         table.add_row(
-            r.pair_id, status, fmt("rotation_error_deg"), fmt("translation_error_mm"),
+            r.pair_id.split("/", 1)[-1], status, fmt("rotation_error_deg"), fmt("translation_error_mm"),
             fmt("gt_point_rmse_mm"), fmt("rmse_mm"), fmt("seconds", 2),
         )  # fmt: skip
     console.print(table)
