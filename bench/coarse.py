@@ -147,6 +147,9 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], pr
 def run(quick: bool, out: Path, progress=None) -> dict:
     """Write the table 1 rows, the attention costs and the headline ratios to `out`; return them."""
     _limit_malloc_caching()
+    # One thread: on these shared cores two OpenMP threads spin-wait and were measured 30x slower.
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)
     t_start = time.time()
     weights = shipped_weights_path().parent
     models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v1.pt")}
@@ -207,6 +210,7 @@ def run(quick: bool, out: Path, progress=None) -> dict:
         "seconds": time.time() - t_start,
         "torch_threads": torch.get_num_threads(),
     }
+    torch.set_num_threads(threads_before)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")

@@ -6,6 +6,7 @@ for millimetre clouds: it subsamples, centres and scales on the way in and maps 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from importlib import resources
@@ -297,8 +298,12 @@ class CoarseModel:
         sampling: str = "random",
         centre: str | None = None,
         seed: int = 0,
+        threads: int | None = 1,
     ) -> np.ndarray:
-        """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source."""
+        """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source.
+
+        One torch thread by default: on shared cores two OpenMP threads spin-waiting were measured 30x slower.
+        """
         source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
         n = n_points or int(self.metadata.get("n_points", 1024))
         centre = centre or self.metadata.get("centre", "per_cloud")
@@ -307,11 +312,23 @@ class CoarseModel:
         T = np.eye(4)
         for _ in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
-            with torch.no_grad():
+            with torch.no_grad(), torch_threads(threads):
                 R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n))
             T_step = denormalise_T(se3.make_T(R[0].double().numpy(), t[0].double().numpy()), frame)
             T = se3.compose(T_step, T)
         return T
+
+
+@contextlib.contextmanager
+def torch_threads(n: int | None):
+    """Run a block with n torch threads (None or 0: leave as is), then restore the previous count."""
+    before = torch.get_num_threads()
+    if n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _as_tensor(points: np.ndarray) -> torch.Tensor:

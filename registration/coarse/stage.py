@@ -27,6 +27,7 @@ class CoarseConfig(Config):
     n_points: int | None = Field(None, ge=16, description="points per cloud for the network; None = its training N")
     network_iterations: int = Field(2, ge=1, description="network passes, each on the re-posed source")
     sampling: Literal["random", "fps"] = "random"
+    torch_threads: int = Field(1, ge=0, description="threads for the network (0 = torch's default); see predict")
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
     use_fallback: Literal["always", "auto", "never"] = Field(
         "always", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
@@ -100,7 +101,12 @@ def coarse_align(
         model = model or load_coarse_model(config.model_path)
         t = time.perf_counter()
         T_net = model.predict(
-            source, target, n_points=config.n_points, iterations=config.network_iterations, sampling=config.sampling
+            source,
+            target,
+            n_points=config.n_points,
+            iterations=config.network_iterations,
+            sampling=config.sampling,
+            threads=config.torch_threads,
         )
         timings["network"] = time.perf_counter() - t
         add("network", T_net, model_version=model.version)

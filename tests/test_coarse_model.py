@@ -1,0 +1,161 @@
+"""Efficient DCP network: attention, Procrustes head, gradients, overfitting, weights on disk, the training loop."""
+
+import numpy as np
+import pytest
+import torch
+
+from registration import metrics, se3
+from registration.coarse import EfficientDCP, NetConfig, dot_product_attention, efficient_attention, load_coarse_model
+from registration.coarse.model import denormalise_T, normalise_pair, normalise_T, procrustes, save_coarse_model
+from registration.coarse.train import DataConfig, TrainConfig, batch, dcp_loss, evaluate, pose_sample, train
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    # Two OpenMP threads on cores shared with other jobs spin-wait: measured 30x slower than one.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+TINY = dict(k=8, edge_dims=(16, 16, 32, 32), emb_dims=32, heads=2, ff_dims=64, groups=4)
+
+
+def _shape(rng, n=64):
+    p = rng.normal(size=(n, 3)) * [3.0, 2.0, 1.0]
+    return p + 0.5 * np.sin(3 * p[:, [1]])  # asymmetric, so the rotation is unique
+
+
+def test_efficient_attention_is_the_factorised_formula():
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (
+        torch.randn(1, 2, 5, 4, generator=g),
+        torch.randn(1, 2, 7, 4, generator=g),
+        torch.randn(1, 2, 7, 4, generator=g),
+    )
+    out = efficient_attention(q, k, v)
+    assert out.shape == (1, 2, 5, 4)
+    rq, rk = torch.softmax(q, dim=-1), torch.softmax(k, dim=-2)
+    by_hand = torch.einsum("bhnd,bhmd,bhmf->bhnf", rq, rk, v)  # sum_m sum_d rq[n, d] rk[m, d] v[m, f]
+    assert torch.allclose(out, by_hand, atol=1e-6)
+    # Both kernels are averages of the values: constant values come back unchanged.
+    ones = torch.ones(1, 2, 7, 4)
+    assert torch.allclose(efficient_attention(q, k, ones), torch.ones(1, 2, 5, 4), atol=1e-6)
+    assert torch.allclose(dot_product_attention(q, k, ones), torch.ones(1, 2, 5, 4), atol=1e-6)
+
+
+def test_procrustes_recovers_an_exact_transform_and_never_reflects():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 50, 3))
+    Rs = [se3.random_rotation_uniform(rng) for _ in range(3)]
+    ts = rng.normal(size=(3, 3))
+    y = np.stack([x[i] @ Rs[i].T + ts[i] for i in range(3)])
+    R, t = procrustes(torch.tensor(x), torch.tensor(y))
+    assert np.abs(R.numpy() - np.stack(Rs)).max() < 1e-9
+    assert np.abs(t.numpy() - ts).max() < 1e-9
+    R_ref, _ = procrustes(torch.tensor(x), torch.tensor(x * [1.0, 1.0, -1.0]))  # a mirror image
+    assert np.allclose(torch.det(R_ref).numpy(), 1.0)
+
+
+def test_procrustes_backward_is_finite_on_degenerate_correspondences():
+    line = torch.linspace(0, 1, 20, dtype=torch.float64)[:, None] * torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64)
+    for src in (line[None].clone(), torch.zeros(1, 20, 3, dtype=torch.float64)):  # collinear; all one point
+        src.requires_grad_(True)
+        dst = (src.detach() + 0.1).requires_grad_(True)
+        R, t = procrustes(src, dst)
+        (R.sum() + t.sum()).backward()
+        assert torch.isfinite(src.grad).all() and torch.isfinite(dst.grad).all()
+        assert torch.isfinite(R).all()
+
+
+@pytest.mark.parametrize("attention", ["efficient", "dot"])
+def test_forward_shapes_and_every_parameter_gets_a_gradient(attention):
+    torch.manual_seed(0)
+    net = EfficientDCP(NetConfig(attention=attention, **TINY))
+    src, tgt = torch.randn(2, 3, 32), torch.randn(2, 3, 40)
+    R, t, scores = net(src, tgt)
+    assert R.shape == (2, 3, 3) and t.shape == (2, 3) and scores.shape == (2, 32, 40)
+    assert torch.allclose(R @ R.transpose(1, 2), torch.eye(3).expand(2, 3, 3), atol=1e-5)
+    assert torch.allclose(scores.sum(-1), torch.ones(2, 32), atol=1e-5)
+    loss, _ = dcp_loss(R, t, scores, src, tgt, torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3), 0.5, 10.0)
+    loss.backward()
+    for name, p in net.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_normalisation_maps_the_transform_back_to_mm_exactly():
+    rng = np.random.default_rng(1)
+    target = _shape(rng) * 50.0 + [300.0, -20.0, 5.0]
+    T = se3.make_T(se3.random_rotation_per_axis(rng, 60.0), rng.uniform(-150, 150, 3))
+    source = se3.apply(se3.invert(T), target)
+    for centre in ("per_cloud", "common"):
+        s_n, t_n, frame = normalise_pair(source, target, centre)
+        assert max(np.linalg.norm(s_n, axis=1).max(), np.linalg.norm(t_n, axis=1).max()) <= 1.0 + 1e-12
+        T_n = normalise_T(T, frame)
+        assert np.allclose(se3.apply(T_n, s_n), t_n, atol=1e-9)
+        assert np.allclose(denormalise_T(T_n, frame), T, atol=1e-9)
+
+
+def test_a_tiny_model_overfits_a_few_pairs():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    data = DataConfig(scale_range=(1.0, 1.0), max_rotation_deg=45.0)
+    samples = [pose_sample(p, p.copy(), data, 48, rng) for p in (_shape(rng, 48), _shape(rng, 48))]
+    src, tgt, R_gt, t_gt = batch(samples)
+    net = EfficientDCP(NetConfig(**TINY))
+    before = evaluate(net, samples)["mean_rot_err_deg"]
+    opt = torch.optim.Adam(net.parameters(), 3e-3)
+    for _ in range(80):
+        R, t, scores = net(src, tgt)
+        loss, _ = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, 0.5, 0.05)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = evaluate(net, samples)["mean_rot_err_deg"]
+    assert before > 10.0 and after < 2.0, (before, after)
+
+
+def test_weights_round_trip_and_bad_files_name_themselves(tmp_path):
+    torch.manual_seed(0)
+    net = EfficientDCP(NetConfig(**TINY))
+    version = save_coarse_model(tmp_path / "edcp-test.pt", net, {"n_points": 64, "centre": "per_cloud"}, half=False)
+    model = load_coarse_model(tmp_path / "edcp-test.pt")
+    assert model.version == version and version.startswith("edcp-test-")
+    assert model.metadata["net"]["emb_dims"] == 32 and (tmp_path / "edcp-test.json").is_file()
+    rng = np.random.default_rng(2)
+    a, b = _shape(rng) * 40, _shape(rng) * 40
+    T = model.predict(a, b)
+    assert se3.is_rigid(T) and np.allclose(T, load_coarse_model(tmp_path / "edcp-test.pt").predict(a, b))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="bad.pt"):
+        load_coarse_model(tmp_path / "bad.pt")
+    with pytest.raises(FileNotFoundError, match="missing.pt"):
+        load_coarse_model(tmp_path / "missing.pt")
+
+
+def test_training_loop_checkpoints_resumes_and_writes_weights(tmp_path):
+    rng = np.random.default_rng(3)
+    pool = [(p * 30.0, p * 30.0) for p in (_shape(rng, 80) for _ in range(3))]
+    cfg = TrainConfig(net=NetConfig(**TINY), name="edcp-tiny", n_points=32, batch_size=2, steps=3, val_every=2)
+    meta = train(cfg, tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
+    assert meta["steps"] == 3 and (tmp_path / "work" / "edcp-tiny" / "last.pt").is_file()
+    meta = train(cfg.model_copy(update={"steps": 5}), tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
+    assert meta["steps"] == 5 and [h["step"] for h in meta["history"]] == [2, 3, 4, 5]
+    model = load_coarse_model(tmp_path / "w" / "edcp-tiny.pt")
+    assert model.metadata["n_points"] == 32 and model.metadata["val_best"]["step"] in (2, 3, 4, 5)
+
+
+def test_shipped_weights_load_and_beat_identity_on_generated_pairs():
+    from registration.synthetic import make_pair
+
+    model = load_coarse_model()
+    assert model.attention == "efficient" and model.version.startswith("edcp-")
+    err_net, err_id = [], []
+    for seed in range(4):
+        pair = make_pair(3_000_000 + seed, n_points=3000, noise_mm=0.1)  # the table 1 protocol, test split
+        T = model.predict(pair.source, pair.target, iterations=2)
+        err_net.append(metrics.rotation_error_deg(T, pair.T_target_source))
+        err_id.append(metrics.rotation_error_deg(np.eye(4), pair.T_target_source))
+    assert np.mean(err_net) < 0.5 * np.mean(err_id), (err_net, err_id)
