@@ -190,28 +190,34 @@ def _render_tiles(items, width: int, height: int) -> list[np.ndarray]:
 
     r = rendering.OffscreenRenderer(width, height)
     r.scene.set_background([1.0, 1.0, 1.0, 1.0])
-    r.scene.view.set_post_processing(False)  # no tone mapping: true colours, and a cheaper frame on llvmpipe
-    r.scene.scene.set_sun_light([-0.4, 0.5, -0.8], [1.0, 1.0, 1.0], 90000)
-    r.scene.scene.enable_sun_light(True)
+    r.scene.view.set_post_processing(False)  # no tone mapping: true colours
     images = []
+    light = np.array([0.45, -0.35, 0.82]) / np.linalg.norm([0.45, -0.35, 0.82])
     for kind, data in items:
         r.scene.clear_geometry()
         mat = rendering.MaterialRecord()
+        # Unlit with baked flat Lambert shading: software Vulkan (llvmpipe) renders lit scenes many times slower.
+        mat.shader = "defaultUnlit"
         if kind == "mesh":
             vertices, triangles = data
-            geom = o3d.geometry.TriangleMesh(
-                o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles.astype(np.int32))
+            corners = vertices[triangles].reshape(-1, 3)  # unshared corners, so each facet is shaded flat
+            fn = np.cross(
+                vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
+                vertices[triangles[:, 2]] - vertices[triangles[:, 0]],
             )
-            geom.compute_vertex_normals()
-            geom.paint_uniform_color([0.62, 0.64, 0.68])  # cast aluminium
-            mat.shader = "defaultLit"
-            mat.base_metallic, mat.base_roughness = 0.3, 0.55
+            fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-12)
+            shade = 0.35 + 0.65 * np.clip(fn @ light, 0.0, 1.0)
+            colors = np.repeat(shade[:, None] * np.array([[0.70, 0.72, 0.76]]), 3, axis=0)  # cast aluminium
+            geom = o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(corners),
+                o3d.utility.Vector3iVector(np.arange(len(corners), dtype=np.int32).reshape(-1, 3)),
+            )
+            geom.vertex_colors = o3d.utility.Vector3dVector(colors)
             pts = vertices
         else:
             pts, colors = data
             geom = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
             geom.colors = o3d.utility.Vector3dVector(colors)
-            mat.shader = "defaultUnlit"
             mat.point_size = 1.5
         r.scene.add_geometry("g", geom, mat)
         lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -223,8 +229,68 @@ def _render_tiles(items, width: int, height: int) -> list[np.ndarray]:
     return images
 
 
-def render_contact_sheet(path: str | os.PathLike, seeds: int = 1, first_seed: int = 0, tile_px=(420, 320)) -> Path:
-    """PNG of every family: `seeds` rows of meshes, then one row of a simulated scan of the first part."""
+def _camera(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre, radius = (lo + hi) / 2, float(np.linalg.norm(hi - lo)) / 2
+    direction = np.array([1.0, -1.25, 0.95]) / np.linalg.norm([1.0, -1.25, 0.95])
+    return centre, centre + radius * 2.9 * direction, radius
+
+
+def _raycast_tiles(items, width: int, height: int) -> list[np.ndarray]:
+    """Render items with Open3D's ray caster: flat Lambert shading for meshes, z-buffered splats for scans."""
+    import open3d as o3d
+
+    images = []
+    light = np.array([0.45, -0.35, 0.82]) / np.linalg.norm([0.45, -0.35, 0.82])
+    for kind, data in items:
+        img = np.ones((height, width, 3))
+        if kind == "mesh":
+            vertices, triangles = data
+            centre, eye, _ = _camera(vertices)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(
+                o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(triangles.astype(np.uint32))
+            )
+            rays = scene.create_rays_pinhole(40.0, centre.tolist(), eye.tolist(), [0.0, 0.0, 1.0], width, height)
+            hit = scene.cast_rays(rays)
+            t = hit["t_hit"].numpy()
+            n = hit["primitive_normals"].numpy()
+            d = rays.numpy()[..., 3:]
+            ok = np.isfinite(t)
+            n = n * -np.sign(np.sum(n * d, axis=-1, keepdims=True))  # the side facing the camera
+            shade = 0.3 + 0.55 * np.clip(n @ light, 0, 1) + 0.15 * np.abs(np.sum(n * d, axis=-1))
+            img[ok] = shade[ok, None] * np.array([0.72, 0.74, 0.78])  # cast aluminium
+            img = img[::-1]  # the pinhole rays run bottom-up; images run top-down
+        else:
+            pts, colors = data
+            centre, eye, _ = _camera(pts)
+            z = (centre - eye) / np.linalg.norm(centre - eye)
+            x = np.cross(z, [0.0, 0.0, 1.0])
+            x /= np.linalg.norm(x)
+            y = np.cross(z, x)
+            rel = pts - eye
+            depth = rel @ z
+            f = 0.5 * height / np.tan(np.radians(20.0))
+            u = np.round(width / 2 + f * (rel @ x) / depth).astype(int)
+            v = np.round(height / 2 + f * (rel @ y) / depth).astype(int)
+            inside = (u >= 0) & (u < width - 1) & (v >= 0) & (v < height - 1) & (depth > 0)
+            order = np.argsort(-depth[inside])  # far first, so near points overwrite
+            uu, vv, cc = u[inside][order], v[inside][order], colors[inside][order]
+            for du in (0, 1):  # 2x2 splats
+                for dv in (0, 1):
+                    img[vv + dv, uu + du] = cc
+        images.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
+    return images
+
+
+def render_contact_sheet(
+    path: str | os.PathLike, seeds: int = 2, first_seed: int = 0, tile_px=(420, 320), renderer: str = "raycast"
+) -> Path:
+    """PNG of every family: `seeds` rows of meshes, then one row of a simulated scan of the first part.
+
+    renderer "raycast" (Open3D RaycastingScene, about 0.1 s a tile) or "filament" (OffscreenRenderer on
+    Vulkan; on llvmpipe on a loaded 2-core machine it measured about a minute a tile).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -248,7 +314,7 @@ def render_contact_sheet(path: str | os.PathLike, seeds: int = 1, first_seed: in
         colors = plt.get_cmap("viridis")(shade)[:, :3]
         items.append(("cloud", (world, colors)))
         titles.append(f"{fam}: one scan\n{len(view.points)} points, coloured by range")
-    images = _render_tiles(items, *tile_px)
+    images = (_raycast_tiles if renderer == "raycast" else _render_tiles)(items, *tile_px)
     cols = len(FAMILIES)
     rows = len(images) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(cols * tile_px[0] / 100, rows * tile_px[1] / 100 + 0.6), dpi=100)

@@ -109,13 +109,17 @@ def generate(out: Path, cfg, inbox_day, workers: int = 1, quiet: bool = False) -
 @synth_app.command("contact-sheet")
 def contact_sheet(
     out: Path = typer.Option(Path("docs/families.png"), "--out", help="PNG to write."),
-    seeds: int = typer.Option(1, "--seeds", help="Mesh rows (parts per family)."),
+    seeds: int = typer.Option(2, "--seeds", help="Mesh rows (parts per family)."),
     seed: int = typer.Option(0, "--seed", help="First part seed."),
+    renderer: str = typer.Option("raycast", "--renderer", help="raycast (fast) or filament (OffscreenRenderer)."),
 ):
     """Render every family (meshes and one simulated scan each) offscreen into one PNG."""
     from storage.datasets import render_contact_sheet
 
-    path = render_contact_sheet(out, seeds=seeds, first_seed=seed)
+    if renderer not in ("raycast", "filament"):
+        typer.echo(f"error: --renderer must be raycast or filament, got {renderer!r}", err=True)
+        raise typer.Exit(2)
+    path = render_contact_sheet(out, seeds=seeds, first_seed=seed, renderer=renderer)
     typer.echo(f"wrote {path}")
 
 
