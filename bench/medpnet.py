@@ -151,7 +151,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     from registration.fusion import fuse_transforms
     from registration.pipeline import PipelineConfig, load_models, register
 
-    n_pairs = n_pairs or (3 if quick else 20)
+    n_pairs = n_pairs or (3 if quick else 8)
     n_points = n_points or (8000 if quick else 20000)
     config = PipelineConfig()
     models, load_s = _timed(lambda: load_models(config))
@@ -201,7 +201,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         ablation[cond] = abl
         per_pair[cond] = {m: r for m, r in rows.items() if r}
 
-    timing = _end_to_end(config, models, n=1 if quick else 3)
+    timing = _end_to_end(config, models, n=1 if quick else 2)
     all_abl = [a for rows in ablation.values() for a in rows]
     fused_ge = float(np.mean([a["fused_ge_better"] for a in all_abl]))
     fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))

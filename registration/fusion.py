@@ -74,6 +74,8 @@ class FusionConfig(Config):
     max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
     plane_k: int = Field(8, ge=1, description="target points of each query's local plane (1: the nearest's normal)")
+    # Off by default: on the bench pairs it cost more than it caught (pairs picked at least as well: 0.85 -> 0.77).
+    tangent_weight: float = Field(0.0, ge=0, description="weight of the in-plane offset from the local centroid")
     trunc_spacing: float = Field(3.0, gt=0, description="residual truncation, in target point spacings")
     trunc_min_mm: float = Field(0.3, gt=0, description="residual truncation, at least this (mm)")
     plausible_ratio: float = Field(0.95, ge=0, le=1, description="inlier fraction vs the best's to shape the set")
@@ -451,6 +453,7 @@ class ResidualSurface:
         self.trunc_mm = max(config.trunc_spacing * self.spacing_mm, config.trunc_min_mm)
         self.plausible_ratio = config.plausible_ratio
         self.plane_k = min(config.plane_k, len(target))
+        self.tangent_weight = config.tangent_weight if self.plane_k > 1 else 0.0
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
@@ -493,10 +496,24 @@ class ResidualSurface:
     def _truncated(self, r: np.ndarray, d: np.ndarray) -> np.ndarray:
         return np.where(d <= self.trunc_mm, np.minimum(np.abs(r), self.trunc_mm), self.trunc_mm)
 
+    def errors(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-point error e = sqrt(r^2 + w |t|^2) and nearest distance d.
+
+        r is the offset along the local plane's normal, t the offset within the plane from the neighbours'
+        centroid (w = config.tangent_weight). A pure point-to-plane residual is blind to sliding along a flat
+        part (a cover slid 0.8 mm in its plane scores the same); the centroid term sees it at edges and holes,
+        where a slid point's neighbours all lie on one side.
+        """
+        r, d, y, n = self.residuals(q)
+        if self.tangent_weight > 0:
+            t2 = np.maximum(np.einsum("ij,ij->i", q - y, q - y) - r**2, 0.0)
+            r = np.sqrt(r**2 + self.tangent_weight * t2)
+        return r, d
+
     def score(self, q: np.ndarray) -> float:
         """Truncated RMSE (mm): points off the surface (no overlap, outliers) count as the truncation distance."""
-        r, d, _, _ = self.residuals(q)
-        return float(np.sqrt(np.mean(self._truncated(r, d) ** 2)))
+        e, d = self.errors(q)
+        return float(np.sqrt(np.mean(self._truncated(e, d) ** 2)))
 
     def common_scores(self, points: np.ndarray, transforms: dict[str, np.ndarray]) -> tuple[dict, np.ndarray | None]:
         """Scores of each transform over the points that are inliers under all plausible ones, and that mask.
@@ -506,7 +523,7 @@ class ResidualSurface:
         Plausible: an inlier fraction of at least config.plausible_ratio x the best one's. Falls back to every point
         (mask None) when the common set is under a tenth of them.
         """
-        res = {k: self.residuals(se3.apply(T, points))[:2] for k, T in transforms.items()}
+        res = {k: self.errors(se3.apply(T, points)) for k, T in transforms.items()}
         inl = {k: d <= self.trunc_mm for k, (_, d) in res.items()}
         # Only plausible transforms shape the set: a diverged channel's few inliers would shrink it to nothing.
         top = max(m.mean() for m in inl.values())

@@ -86,7 +86,7 @@ def _bad_files(tmp_path, good_target):
     np.savetxt(nan, pts)
     far = tmp_path / "far.npy"
     lo, hi = good_target.min(axis=0), good_target.max(axis=0)
-    np.save(far, np.random.default_rng(1).uniform(lo, hi, (3000, 3)) + 5000.0)
+    np.save(far, np.random.default_rng(1).uniform(lo, hi, (600, 3)) + 5000.0)
     return {
         "missing": (tmp_path / "missing.ply", "no such file"),
         "corrupt": (corrupt, ""),
