@@ -1,0 +1,356 @@
+"""The flows on a real Prefect server and a real two-node Ray cluster, both on loopback (one of each per module).
+
+Order matters and is fixed by the file: the served backfill (schema, catalog, archive, a corrupt scan), then the
+flow killed mid-run and rerun, then the Ray worker node killed mid-batch (which leaves the cluster one node short).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import date
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+
+from flows.reprocess import ReprocessWindow
+
+BIN = Path(sys.executable).parent
+ROOT = Path(__file__).resolve().parents[1]
+DAY = date(2026, 12, 1)
+pytestmark = pytest.mark.slow
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait(pred, timeout: float, what: str, every: float = 0.5):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        out = pred()
+        if out:
+            return out
+        time.sleep(every)
+    raise TimeoutError(f"{what}: not after {timeout:.0f} s")
+
+
+def _stop(proc: subprocess.Popen, grace: float = 20.0) -> None:
+    # Each helper process leads its own process group: end the group (its children with it), by id.
+    if proc.poll() is not None:
+        return
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(grace)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+
+class Stack:
+    """A `prefect server start` and a two-node Ray cluster (head + one worker node), all on 127.0.0.1."""
+
+    def __init__(self, root: Path):
+        self.root = root
+        self.procs: list[subprocess.Popen] = []
+        self.api_url = ""
+        self.ray_address = ""
+        self.worker: subprocess.Popen | None = None
+
+    def env(self, **extra) -> dict:
+        env = dict(os.environ)
+        env.update(
+            PREFECT_API_URL=self.api_url,
+            PREFECT_SERVER_ANALYTICS_ENABLED="false",
+            RAY_ADDRESS=self.ray_address,
+            MEDPNET_WORKDIR=str(self.root / "work"),
+            PYTHONUNBUFFERED="1",
+        )
+        env.update(extra)
+        return env
+
+    def spawn(self, args: list[str], log: str, **env) -> subprocess.Popen:
+        out = open(self.root / log, "ab")
+        proc = subprocess.Popen(
+            args, stdout=out, stderr=subprocess.STDOUT, env=self.env(**env), start_new_session=True, cwd=self.root
+        )
+        self.procs.append(proc)
+        return proc
+
+    def start(self) -> None:
+        port = _free_port()
+        self.api_url = f"http://127.0.0.1:{port}/api"
+        home = self.root / "prefect-home"
+        self.spawn(
+            [str(BIN / "prefect"), "server", "start", "--host", "127.0.0.1", "--port", str(port)],
+            "prefect-server.log",
+            PREFECT_HOME=str(home),
+            PREFECT_API_URL="",
+        )
+        gcs = _free_port()
+        self.ray_address = f"127.0.0.1:{gcs}"
+        ray = str(BIN / "ray")
+        common = ["--node-ip-address", "127.0.0.1", "--num-cpus", "1", "--disable-usage-stats", "--block"]
+        self.spawn(
+            [ray, "start", "--head", "--port", str(gcs), "--include-dashboard", "false"]
+            + ["--temp-dir", str(self.root / "ray")]
+            + common,
+            "ray-head.log",
+        )
+        _wait(self._healthy, 120, "prefect server health")
+        _wait(lambda: self._ray_nodes() >= 1, 120, "ray head")
+        self.worker = self.spawn([ray, "start", "--address", self.ray_address] + common, "ray-worker.log")
+        _wait(lambda: self._ray_nodes() >= 2, 120, "ray worker node")
+
+    def _healthy(self) -> bool:
+        try:
+            return httpx.get(f"{self.api_url}/health", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def _ray_nodes(self) -> int:
+        import ray
+
+        if not ray.is_initialized():
+            try:
+                # This test process joins as a driver: the node-kill test runs its flow from here.
+                ray.init(address=self.ray_address, log_to_driver=False, configure_logging=False)
+            except Exception:  # the head's GCS is not up yet
+                return 0
+        return sum(n["Alive"] for n in ray.nodes())
+
+    def kill_worker_node(self) -> None:
+        os.killpg(self.worker.pid, signal.SIGKILL)
+
+    def stop(self) -> None:
+        import ray
+
+        ray.shutdown()
+        for proc in reversed(self.procs):
+            _stop(proc)
+
+
+@pytest.fixture(scope="module")
+def stack():
+    # Not under pytest's basetemp: another pytest session on the machine prunes old basetemps while this runs.
+    root = Path(tempfile.mkdtemp(prefix="medpnet-flows-test-"))
+    # Every process of the module reads one frozen pipeline config: the catalog key includes its fingerprint.
+    from registration.pipeline import PipelineConfig
+
+    config = root / "medpnet.yaml"
+    config.write_text(yaml.safe_dump({"pipeline": PipelineConfig().model_dump(mode="json")}))
+    os.environ["MEDPNET_CONFIG"] = str(config)
+    s = Stack(root)
+    _seed_models(s.root / "work" / "models")
+    try:
+        s.start()
+        yield s
+    finally:
+        s.stop()
+        os.environ.pop("MEDPNET_CONFIG", None)
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _write_day(inbox: Path, day: date, parts: int, seed: int, points: int = 8000) -> list[str]:
+    """A production day of `parts` parts, two views each, in the inbox layout; returns the part serials."""
+    from medpnet.commands.demo import write_day
+
+    return write_day(inbox, day, parts, 2, seed, points)
+
+
+def _seed_models(models_root: Path) -> None:
+    """Stand-in champions for a checkout whose trained weights are not shipped yet (the prior still verifies)."""
+    from registration.coarse.model import EfficientDCP, NetConfig, save_coarse_model
+    from registration.fusion import FEATURE_NAMES, FusionMLP, FusionModel
+    from storage.models import ModelRegistry, RegistryError
+
+    registry = ModelRegistry(models_root)
+    tmp = models_root.parent / "standin"
+    for name in ("coarse", "fusion"):
+        try:
+            registry.champion(name)
+            continue
+        except RegistryError:
+            pass
+        if name == "coarse":
+            path = tmp / "edcp-standin.pt"
+            save_coarse_model(path, EfficientDCP(NetConfig(emb_dims=64, ff_dims=64, edge_dims=(16, 16, 32, 64))), {})
+        else:
+            path = FusionModel(
+                FusionMLP(len(FEATURE_NAMES), [32, 64, 32]), {"version": "standin", "hidden": [32, 64, 32]}
+            ).save(tmp / "fusion-standin.pt")
+        registry.promote(name, registry.register(name, path, {"note": "test stand-in"}))
+
+
+def _catalog(stack: Stack):
+    from storage.catalog import Catalog
+
+    return Catalog(stack.root / "work" / "catalog.sqlite")
+
+
+def _rows(stack: Stack, day: date):
+    return _catalog(stack).query(date_from=day, date_to=day)
+
+
+@pytest.fixture(scope="module")
+def api(stack):
+    import prefect.settings as ps
+
+    with ps.temporary_settings(updates={ps.PREFECT_API_URL: stack.api_url}):
+        os.environ["PREFECT_API_URL"] = stack.api_url
+        try:
+            yield stack.api_url
+        finally:
+            os.environ.pop("PREFECT_API_URL", None)
+
+
+def _deployment(api_url: str, name: str) -> dict | None:
+    r = httpx.get(f"{api_url}/deployments/name/{name}", timeout=10)
+    return r.json() if r.status_code == 200 else None
+
+
+def test_served_backfill_form_run_through_the_api_lands_in_catalog_and_archive(stack, api):
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+    from prefect.deployments import run_deployment
+
+    from flows.reprocess import ARTIFACT_KEY
+    from storage.mcap_archive import read_result_archive
+
+    work = stack.root / "work"
+    serials = _write_day(work / "inbox", DAY, parts=3, seed=11)
+    bad = work / "inbox" / DAY.isoformat() / serials[2] / "view-1.ply"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])  # a scan cut off mid-transfer
+
+    serve = stack.spawn([str(BIN / "medpnet"), "serve", "--workdir", str(work)], "serve.log")
+    names = ("reprocess/nightly", "reprocess/backfill", "train-fusion/retrain-fusion", "train-coarse/retrain-coarse")
+    deps = _wait(lambda: all(_deployment(api, n) for n in names) and {n: _deployment(api, n) for n in names}, 180,
+                 "the four served deployments", every=2)  # fmt: skip
+    backfill = deps["reprocess/backfill"]
+
+    # The custom-run form, as the UI reads it: the window's fields with types, defaults and descriptions.
+    schema = backfill["parameter_openapi_schema"]
+    ref = schema["properties"]["window"]
+    name = (ref.get("$ref") or ref["allOf"][0]["$ref"]).rsplit("/", 1)[-1]
+    fields = schema["definitions"][name]["properties"]
+    assert set(fields) == {"date_from", "date_to", "part_serials", "families", "force"}
+    assert all(f.get("description") for f in fields.values())
+    assert {"type": "string", "format": "date"} in fields["date_from"]["anyOf"] and fields["date_from"][
+        "default"
+    ] is None
+    assert fields["part_serials"]["type"] == "array" and fields["part_serials"]["items"]["type"] == "string"
+    assert fields["force"]["type"] == "boolean" and fields["force"]["default"] is False
+    assert backfill["schedules"] == []
+    nightly = _deployment(api, "reprocess/nightly")
+    assert [s["schedule"]["cron"] for s in nightly["schedules"]] == ["0 2 * * *"] and not nightly["paused"]
+    assert _deployment(api, "train-fusion/retrain-fusion")["schedules"]
+    assert _deployment(api, "train-coarse/retrain-coarse")["schedules"]
+
+    window = ReprocessWindow(date_from=DAY, date_to=DAY).model_dump(mode="json")
+    run = run_deployment("reprocess/backfill", parameters={"window": window}, timeout=600)
+    assert run.state.is_completed(), run.state
+
+    rows = {r.pair_id: r for r in _rows(stack, DAY)}
+    assert len(rows) == 3 and all(r.status in ("done", "failed") for r in rows.values())
+    corrupt = next(r for r in rows.values() if r.part_serial == serials[2])
+    assert corrupt.status == "failed" and str(bad) in corrupt.error and "truncated" in corrupt.error
+    # Only the corrupt scan's pair fails for its input; the others ran (an alignment the pipeline rejects
+    # would be a failure of the method, reported with the fused stage's reason, never a load error).
+    others = [r for r in rows.values() if r is not corrupt]
+    assert all(r.status == "done" or r.error.startswith("fuse: ") for r in others)
+    done = [r for r in others if r.status == "done"]
+    assert done, [(r.pair_id, r.error) for r in others]
+    for r in done:
+        result, *_ = read_result_archive(r.archive_path)
+        assert result.stages.keys() >= {"coarse", "icp", "ndt", "fused"}
+        assert result.T_target_source == pytest.approx(np.array(r.metrics["T_target_source"]), abs=1e-12)
+        assert r.metrics["rotation_error_deg"] < 2.0 and r.metrics["translation_error_mm"] < 5.0
+    with get_client(sync_client=True) as client:
+        art = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[ARTIFACT_KEY])))
+    text = "\n".join(a.data for a in art)
+    assert corrupt.pair_id in text and "truncated" in text
+
+    _stop(serve)  # SIGTERM, as a restart does: the schedules must stay active
+    assert not _deployment(api, "reprocess/nightly")["paused"]
+
+
+def test_flow_killed_mid_run_reruns_only_the_rest(stack, api):
+    day = date(2026, 12, 2)
+    work = stack.root / "work"
+    _write_day(work / "inbox", day, parts=3, seed=22)
+    code = (
+        "import json, sys; from datetime import date; from flows.reprocess import reprocess, ReprocessWindow;"
+        f"s = reprocess(window=ReprocessWindow(date_from=date.fromisoformat('{day}')), workdir=sys.argv[1]);"
+        "open(sys.argv[2], 'w').write(json.dumps(s))"
+    )
+    # Both drivers import one frozen copy of the code: in a checkout that changes under the test, a config
+    # default edited between the two runs would change the key (as it should) and redo every pair.
+    src = str(stack.root / "src")
+    for package in ("registration", "storage", "tasks", "flows", "medpnet"):
+        shutil.copytree(ROOT / package, Path(src) / package, ignore=shutil.ignore_patterns("__pycache__"))
+    proc = stack.spawn([str(BIN / "python"), "-c", code, str(work), os.devnull], "killed-flow.log", PYTHONPATH=src)
+    _wait(lambda: any(r.status == "done" for r in _rows(stack, day)), 400, "a first pair done", every=1)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    before = {r.pair_id: (r.updated_at, Path(r.archive_path).stat().st_mtime_ns) for r in _rows(stack, day)
+              if r.status == "done"}  # fmt: skip
+    assert 1 <= len(before) < 3, before
+
+    # The rerun is a fresh process too, as after a real crash, importing the same code as the killed run.
+    rerun = stack.spawn(
+        [str(BIN / "python"), "-c", code, str(work), str(stack.root / "rerun.json")], "rerun.log", PYTHONPATH=src
+    )
+    assert rerun.wait(600) == 0, (stack.root / "rerun.log").read_text()[-3000:]
+    summary = json.loads((stack.root / "rerun.json").read_text())
+    keys = [
+        (r.pair_id, r.status, r.key.config_fingerprint, r.key.model_versions, r.key.source_hash[:8])
+        for r in _rows(stack, day)
+    ]
+    assert len(keys) == 3, f"one catalog row per pair (the rerun uses the same keys): {keys}"
+    rows = {r.pair_id: r for r in _rows(stack, day)}
+    assert len(rows) == 3 and all(r.status == "done" for r in rows.values()), [
+        (r.pair_id, r.error) for r in rows.values()
+    ]
+    assert summary["skipped"] == len(before) and summary["done"] == 3 - len(before)
+    for pair_id, (updated, mtime) in before.items():
+        assert rows[pair_id].updated_at == updated and Path(rows[pair_id].archive_path).stat().st_mtime_ns == mtime
+
+
+def test_worker_node_killed_mid_batch_every_pair_done_once(stack, api):
+    from flows.reprocess import reprocess
+
+    day = date(2026, 12, 3)
+    work = stack.root / "work"
+    _write_day(work / "inbox", day, parts=3, seed=33)
+    killed = {}
+
+    def killer():
+        _wait(lambda: any(r.status == "done" for r in _rows(stack, day)), 400, "a first pair done", every=0.5)
+        killed["done_at_kill"] = sum(r.status == "done" for r in _rows(stack, day))
+        stack.kill_worker_node()
+
+    thread = threading.Thread(target=killer, daemon=True)
+    thread.start()
+    summary = reprocess(window=ReprocessWindow(date_from=day), workdir=str(work))
+    thread.join(5)
+    assert killed and killed["done_at_kill"] < 3, killed
+    rows = _rows(stack, day)
+    assert len(rows) == 3 and all(r.status == "done" for r in rows), [(r.pair_id, r.status, r.error) for r in rows]
+    assert all(r.attempts == 1 for r in rows), "a lost pair is resubmitted under its claim, not claimed again"
+    archives = sorted((work / "archive" / "results" / day.isoformat()).rglob("*.mcap"))
+    assert len(archives) == 3 and sorted(r.archive_path for r in rows) == [str(p) for p in archives]
+    assert summary["done"] == 3 and summary["failed"] == 0
+    print(json.dumps({"killed": killed, "resubmitted": summary.get("resubmitted")}))
