@@ -14,6 +14,7 @@ from registration import metrics, se3
 from registration.results import RegistrationResult
 from registration.synthetic import make_pair
 from storage import clouds
+from storage.mcap_archive import read_result_archive
 
 runner = CliRunner()
 
@@ -44,8 +45,8 @@ def _invoke(*args):
 
 def test_register_one_pair_writes_the_contract_json(pair_files, tmp_path):
     d, pairs = pair_files
-    out = tmp_path / "result.json"
-    r = _invoke(d / "s0.ply", d / "t0.ply", "--out", out)
+    out, archive = tmp_path / "result.json", tmp_path / "pair.mcap"
+    r = _invoke(d / "s0.ply", d / "t0.ply", "--out", out, "--archive", archive)
     assert r.exit_code == 0, r.output
     data = json.loads(out.read_text())
     assert {"T_target_source", "fitness", "rmse_mm", "seconds", "stages"} <= set(data)
@@ -55,6 +56,9 @@ def test_register_one_pair_writes_the_contract_json(pair_files, tmp_path):
     assert metrics.rotation_error_deg(T, pairs[0].T_target_source) < 0.1
     assert "fitness" in r.output and "weights icp" in r.output
     RegistrationResult.from_json(data)
+    back = read_result_archive(archive)  # the MCAP holds the same result and every stage's transform
+    np.testing.assert_allclose(back.result.T_target_source, T)
+    assert {"coarse", "icp", "ndt", "fused"} <= set(back.stage_transforms)
 
 
 def test_config_file_from_config_dump_is_used(pair_files, tmp_path):
