@@ -118,12 +118,16 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def table_rows(condition: str, pairs: list, models: dict, methods: list[str], progress=None) -> list[dict]:
-    """One row per method on these pairs."""
+NETWORKS = ("efficient_dcp", "dcp_v2", "efficient_dcp_2pass", "dcp_v2_2pass")
+
+
+def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_slow: int, progress=None) -> list[dict]:
+    """One row per method: the networks on every pair, the slower global methods on the first n_slow."""
     rows = []
     for method in methods:
         Ts, secs = [], []
-        for p in pairs:
+        subset = pairs if method in NETWORKS else pairs[:n_slow]
+        for p in subset:
             if method in models:
                 iters = 2 if method.endswith("_2pass") else 1
                 T, s = _timed(lambda p=p, m=models[method], it=iters: m.predict(p.source, p.target, iterations=it))
@@ -140,7 +144,7 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], pr
             secs.append(s)
             if progress:
                 progress(1)
-        rows.append(_row(method, condition, Ts, pairs, secs))
+        rows.append(_row(method, condition, Ts, subset, secs))
     return rows
 
 
@@ -155,17 +159,24 @@ def run(quick: bool, out: Path, progress=None) -> dict:
     models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v1.pt")}
     models["efficient_dcp_2pass"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2"]
-    n_t1, n_so3, points = (10, 10, 4000) if quick else (100, 200, 8000)
+    # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
+    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (100, 30, 40, 8000)
 
     rows = table_rows(
         "table1",
         _pairs(n_t1, "per_axis", points, 0),
         models,
-        ["efficient_dcp", "dcp_v2", "efficient_dcp_2pass", "dcp_v2_2pass", "fpfh_ransac", "fgr", "coarse_stage"],
+        [*NETWORKS, "fpfh_ransac", "fgr", "coarse_stage"],
+        n_slow,
         progress,
     )
     rows += table_rows(
-        "uniform_so3", _pairs(n_so3, "uniform", points, 10_000), models, ["efficient_dcp", "coarse_stage"], progress
+        "uniform_so3",
+        _pairs(n_so3, "uniform", points, 10_000),
+        models,
+        ["efficient_dcp", "coarse_stage"],
+        n_so3,
+        progress,
     )
     attention = attention_costs([1024, 2048, 4096], quick, models["efficient_dcp"].net.cfg)
 

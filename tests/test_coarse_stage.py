@@ -32,8 +32,9 @@ def test_a_wrong_network_guess_is_caught_by_the_fallback(big_rotation_pair):
     p = big_rotation_pair
     r = coarse_align(p.source, p.target, CoarseConfig(network_iterations=1), model=_untrained_model())
     names = [h["name"] for h in r.extra["hypotheses"]]
-    assert names == ["network", "identity", "centroid", "ransac"]
-    assert r.extra["chosen"] == "ransac", r.extra["hypotheses"]
+    assert names[:4] == ["network", "identity", "centroid", "ransac"]
+    assert all("+flip_" in n for n in names[4:]) and len(names) == 7  # the leader's principal-axis flips
+    assert r.extra["chosen"].startswith("ransac"), r.extra["hypotheses"]
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 3.0
     assert r.converged and r.method == "coarse" and se3.is_rigid(r.T_target_source)
     for h in r.extra["hypotheses"]:
@@ -44,7 +45,7 @@ def test_a_wrong_network_guess_is_caught_by_the_fallback(big_rotation_pair):
 def test_a_robot_pose_prior_is_a_hypothesis():
     p = make_pair(3_500_001, family="pump_body", n_points=5000, noise_mm=0.1, rotation="uniform")
     prior = p.T_target_source @ se3.make_T(se3.rotation_about_axis([1.0, 1.0, 0.0], 4.0), [2.0, -1.0, 0.5])
-    cfg = CoarseConfig(use_network=False, use_fallback="never", include_centroid=False)
+    cfg = CoarseConfig(use_network=False, use_fallback="never", include_centroid=False, symmetry_flips=False)
     r = coarse_align(p.source, p.target, cfg, prior_T_target_source=prior)
     assert [h["name"] for h in r.extra["hypotheses"]] == ["prior", "identity"]
     assert r.extra["chosen"] == "prior"

@@ -39,6 +39,9 @@ class CoarseConfig(Config):
     verify_iterations: int = Field(15, ge=1, description="ICP iterations per verification level (two levels)")
     verify_distance_voxels: float = Field(2.0, gt=0, description="inlier distance of the verified fitness (voxels)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
+    symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
+    finalist_margin: float = Field(0.03, ge=0, description="hypotheses this close to the top fitness are re-scored")
+    fine_factor: float = Field(2.5, ge=1, description="finer re-scoring voxel = verification voxel / this (1 = off)")
 
 
 def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -48,8 +51,8 @@ def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 class _Verifier:
     """A short, cheap `multiscale_icp` (two voxel levels, no raw final level) that refines and scores a hypothesis."""
 
-    def __init__(self, source: np.ndarray, target: np.ndarray, config: CoarseConfig):
-        self.voxel = pair_voxel_mm(target, config.verify_points)
+    def __init__(self, source: np.ndarray, target: np.ndarray, config: CoarseConfig, voxel: float | None = None):
+        self.voxel = voxel or pair_voxel_mm(target, config.verify_points)
         self.source, self.target = source, target
         self.icp = ICPConfig(
             method="point_to_plane",
@@ -66,6 +69,24 @@ class _Verifier:
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
         r = multiscale_icp(self.source, self.target, T, self.icp)
         return r.T_target_source, float(r.fitness), float(r.rmse_mm)
+
+
+def _leader(hypotheses: list[dict]) -> dict:
+    """Highest verified fitness; within 0.01 of it, the lower residual."""
+    top = max(h["fitness"] for h in hypotheses)
+    return min((h for h in hypotheses if h["fitness"] >= top - 0.01), key=lambda h: h["rmse_mm"])
+
+
+def _principal_flips(target: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """180 deg rotations about the target's three principal axes through its centroid."""
+    pts = np.asarray(target)[:: max(1, len(target) // 20000)]
+    c = pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((pts - c).T))
+    flips = []
+    for i, name in enumerate(("minor", "mid", "major")):
+        R = se3.rotation_about_axis(vecs[:, i], 180.0)
+        flips.append((name, se3.make_T(R, c - R @ c)))
+    return flips
 
 
 def coarse_align(
@@ -120,9 +141,30 @@ def coarse_align(
         timings[config.fallback.method] = g.seconds
         add(config.fallback.method, g.T_target_source, raw_fitness=g.fitness)
 
-    # Highest verified fitness wins; within 0.01 of it, the lower residual.
+    if config.symmetry_flips:
+        # Die castings are often nearly symmetric at the verification voxel: a 180 deg flip about a principal
+        # axis verifies almost as well as the truth and RANSAC may return it. Try the flips of the leader too.
+        lead = _leader(hypotheses)
+        T_lead = se3.from_list(lead["T_target_source"])
+        for axis_name, F in _principal_flips(target):
+            add(f"{lead['name']}+flip_{axis_name}", F @ T_lead)
+    # Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features
+    # (holes, bosses, ribs) break the near-symmetries; highest fine fitness wins, ties to the lower residual.
     top = max(h["fitness"] for h in hypotheses)
-    best = min((h for h in hypotheses if h["fitness"] >= top - 0.01), key=lambda h: h["rmse_mm"])
+    finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
+    if len(finalists) > 1 and config.fine_factor > 1:
+        fine = _Verifier(source, target, config, voxel=verify.voxel / config.fine_factor)
+        t = time.perf_counter()
+        for h in finalists:
+            T_f, f_fit, f_rmse = fine(se3.from_list(h["T_target_source"]))
+            h.update(fine_fitness=f_fit, fine_rmse_mm=f_rmse, fine_T_target_source=se3.as_list(T_f))
+        timings["fine_rescore"] = time.perf_counter() - t
+        top_f = max(h["fine_fitness"] for h in finalists)
+        best = min((h for h in finalists if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
+        best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
+                "T_target_source": best["fine_T_target_source"]}  # fmt: skip
+    else:
+        best = _leader(hypotheses)
     converged = best["fitness"] >= config.min_fitness
     return StageResult(
         method="coarse",
