@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import open3d as o3d
@@ -73,6 +74,9 @@ class FusionConfig(Config):
     n_check_points: int = Field(12000, ge=100, description="source points of the final never-worse check")
     max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
+    plane_mode: Literal["query", "cached"] = Field(
+        "query", description="query: a plane per query point; cached: the nearest target point's, fitted once"
+    )
     plane_k: int = Field(8, ge=1, description="target points of each query's local plane (1: the nearest's normal)")
     # Off by default: on the bench pairs it cost more than it caught (pairs picked at least as well: 0.85 -> 0.77).
     tangent_weight: float = Field(0.0, ge=0, description="weight of the in-plane offset from the local centroid")
@@ -447,6 +451,9 @@ class ResidualSurface:
         self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
         self._nns.knn_index()
         self._normals = np.full((len(target), 3), np.nan)
+        self._centroids = np.full((len(target), 3), np.nan)
+        self._plane_normals = np.full((len(target), 3), np.nan)
+        self.plane_mode = config.plane_mode
         probe = target[rng.choice(len(target), min(1000, len(target)), replace=False)]
         _, d2 = self._knn(probe, 2)
         self.spacing_mm = float(np.median(np.sqrt(d2[:, -1]))) if len(target) > 1 else 1.0
@@ -471,6 +478,18 @@ class ResidualSurface:
             self._normals[missing] = vecs[:, :, 0]
         return self._normals[idx]
 
+    def planes(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(centroid, normal) of the plane_k-neighbourhood of target points idx, computed once each."""
+        missing = np.unique(idx[np.isnan(self._centroids[idx, 0])])
+        if len(missing):
+            nb, _ = self._knn(self.points[missing], self.plane_k)
+            P = self.points[nb]
+            c = P.mean(axis=1)
+            P = P - c[:, None, :]
+            _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
+            self._centroids[missing], self._plane_normals[missing] = c, vecs[:, :, 0]
+        return self._centroids[idx], self._plane_normals[idx]
+
     def residuals(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Residual r to the local target plane, nearest-point distance d, the plane's point y and normal n.
 
@@ -479,6 +498,12 @@ class ResidualSurface:
         by their alignment rather than by which target point happens to be nearest.
         """
         k = self.plane_k
+        if self.plane_mode == "cached" and k > 1:
+            # The plane of the nearest target point's neighbourhood, fitted once per target point: one 1-NN query.
+            idx, d2 = self._knn(q, 1)
+            i = idx[:, 0]
+            y, n = self.planes(i)
+            return np.einsum("ij,ij->i", q - y, n), np.sqrt(d2[:, 0]), y, n
         idx, d2 = self._knn(q, k)
         d = np.sqrt(d2[:, 0])
         if k == 1:
