@@ -206,11 +206,15 @@ def fmt(v, digits: int = 4) -> str:
         return v
     if isinstance(v, bool):
         return str(v)
+    if isinstance(v, list) and len(v) <= 12 and all(isinstance(x, int | float) for x in v):
+        return "[" + ", ".join(fmt(x, digits) for x in v) + "]"
     if not isinstance(v, int | float):
         return json.dumps(v, default=str)[:80]  # a nested record: shown, not interpreted
     if not math.isfinite(v):
         return str(v)
-    if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e6):
+    if 1e4 <= abs(v) < 1e9:
+        return f"{v:,.0f}"  # counts and large sizes read better whole: 200,000 points
+    if v != 0 and (abs(v) < 1e-3 or abs(v) >= 1e9):
         return f"{v:.{digits - 1}e}"
     return f"{v:.{digits}g}"
 
@@ -513,7 +517,9 @@ def flatten(d: dict, prefix: str = "", depth: int = 3) -> list[tuple[str, object
         if isinstance(v, dict) and depth > 1:
             out += flatten(v, key + ".", depth - 1)
         elif isinstance(v, list):
-            if len(v) <= 8 and all(v_ is None or isinstance(v_, str | int | float) for v_ in v):
+            if len(v) <= 12 and all(isinstance(v_, int | float) for v_ in v):
+                out.append((key, v))
+            elif len(v) <= 8 and all(v_ is None or isinstance(v_, str | int | float) for v_ in v):
                 out.append((key, json.dumps(v)))
         elif not isinstance(v, dict):
             out.append((key, v))
