@@ -160,7 +160,7 @@ def run(quick: bool, out: Path, progress=None) -> dict:
     models["efficient_dcp_2pass"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2"]
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
-    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (100, 30, 40, 8000)
+    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 20, 6000)
 
     rows = table_rows(
         "table1",
