@@ -80,15 +80,15 @@ def _call(method: str, pair, init: np.ndarray, scale: peers.Scale, pcl_timeout_s
     """One method on one pair: errors against ground truth, seconds, peak MiB (or an error note)."""
     gt = pair.T_target_source
     clean = pair.clean_source if pair.clean_source is not None else pair.source
-    note = None
+    cpu = None  # process CPU seconds, all threads: less sensitive than wall time to a shared machine's load
     try:
         if method.startswith("pcl_"):
             T, seconds, peak = peers.run_pcl(method, pair.source, pair.target, init, scale, pcl_timeout_s)
         elif method == "channels_parallel":
             with PeakRSS() as mem:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 icp, ndt = run_channels(pair.source, pair.target, init)
-                seconds = time.perf_counter() - t0
+                seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
             peak = mem.mb
             # Both channels feed the fusion stage: report the worse one, not a ground-truth pick.
             errs = [metrics.gt_point_rmse_mm(clean, r.T_target_source, gt) for r in (icp, ndt)]
@@ -96,9 +96,9 @@ def _call(method: str, pair, init: np.ndarray, scale: peers.Scale, pcl_timeout_s
         else:
             fn = _ours(method) or peers.PEERS[method]
             with PeakRSS() as mem:
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 T = fn(pair.source, pair.target, init, scale)
-                seconds = time.perf_counter() - t0
+                seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
             peak = mem.mb
     except (TimeoutError, RuntimeError, FileNotFoundError) as exc:
         return {"error": f"{type(exc).__name__}: {exc}"}
@@ -110,7 +110,7 @@ def _call(method: str, pair, init: np.ndarray, scale: peers.Scale, pcl_timeout_s
         "trans_err_mm": metrics.translation_error_mm(T, gt),
         "seconds": seconds,
         "peak_mb": peak,
-        "note": note,
+        "cpu_seconds": cpu,
     }
 
 
@@ -183,15 +183,24 @@ def _parallel_modes(pair, repeats: int) -> dict:
     return out
 
 
-def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, **_) -> dict:
-    """Run the benchmark, write the JSON to `out`, return it."""
+def run(
+    quick: bool,
+    out: Path,
+    progress: Callable[[int], None] | None = None,
+    sections: tuple[str, ...] = ("tables", "scale"),
+    scale_ns: list[int] | None = None,
+    **_,
+) -> dict:
+    """Run the benchmark (tables 2-3, then the scale curve), write the JSON to `out`, return it."""
     started = datetime.now(UTC).isoformat(timespec="seconds")
+    load_at_start = list(os.getloadavg())
     advance = progress or (lambda n=1: None)
     pcl = peers.pcl_available()
     table_n = 20_000 if quick else 200_000
-    seeds = [0] if quick else [0, 1, 2]
+    seeds = [0] if quick else [0, 1]
     conditions = TABLE2 + (TABLE3 if not quick else [TABLE3[2], TABLE3[5]])
-    scale_ns = [10_000, 30_000, 100_000, 200_000] if quick else [10_000, 100_000, 200_000, 1_000_000, 5_000_000]
+    default_ns = [10_000, 30_000, 100_000, 200_000] if quick else [10_000, 100_000, 200_000, 1_000_000, 5_000_000]
+    scale_ns = scale_ns or default_ns
     scale_methods = ("multiscale_icp", "multiscale_ndt", "channels_parallel", "open3d_icp", "small_gicp")
     notes = []
     methods = list(OURS) + [m for m in PEER_NAMES if not m.startswith("pcl_") or pcl[m]]
@@ -201,6 +210,9 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
     pcl_timeout = 10.0 if quick else 60.0
     rows: list[dict] = []
     errors: list[str] = []
+    cpu_seconds: dict[str, float] = {}
+    t_start = time.perf_counter()
+    budget_s = 110.0 if quick else 40 * 60.0  # past it, the remaining scale sizes are skipped (noted)
 
     def measure(cond: str, pairs: list, names, n: int):
         for method in names:
@@ -211,16 +223,26 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
                     errors.append(f"{method} / {cond} / seed {pair.seed}: {c['error']}")
                 calls.append(c)
             rows.append(_row(method, cond, n, calls))
+            cpus = [c["cpu_seconds"] for c in calls if c.get("cpu_seconds") is not None]
+            if cpus:
+                cpu_seconds[f"{method}/{cond}"] = float(np.median(cpus))
             advance(1)
 
-    for cond, kw in conditions:
+    for cond, kw in conditions if "tables" in sections else []:
         pairs = list(_pairs(kw, table_n, seeds))
         # PCL's ICP is slow at full size: one pair per condition keeps the run bounded.
-        measure(cond, pairs, [m for m in methods if m != "pcl_icp"], table_n)
-        if "pcl_icp" in methods and (not quick or cond == "table2_clean"):
+        names = [m for m in methods if m != "pcl_icp"]
+        if cond.startswith("table3") and not quick:
+            # Table 3 compares ICP, NDT and MDR: the single-scale Open3D/small_gicp/PCL peers, not every variant.
+            names = [m for m in names if m not in ("open3d_gicp", "small_vgicp")]
+        measure(cond, pairs, names, table_n)
+        if "pcl_icp" in methods and (cond.startswith("table2") if not quick else cond == "table2_clean"):
             measure(cond, pairs[:1], ["pcl_icp"], table_n)
-    modes = _parallel_modes(next(_pairs({}, table_n, [0])), repeats=1 if quick else 3)
-    for n in scale_ns:
+    modes = _parallel_modes(next(_pairs({}, table_n, [0])), repeats=1 if quick else 3) if "tables" in sections else {}
+    for n in scale_ns if "scale" in sections else []:
+        if time.perf_counter() - t_start > budget_s:
+            notes.append(f"scale sizes from {n} up skipped: the run passed its {budget_s:.0f} s budget")
+            break
         pair = next(_pairs({}, n, [0]))
         # Quick: only ours and the fastest peers on the curve; full: every peer up to 2e5, then the fastest.
         names = scale_methods if (quick or n > 200_000) else [m for m in methods if m != "pcl_icp"]
@@ -238,8 +260,8 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
         "ndt_rmse_vs_pcl_ndt": _ratio(rows, "multiscale_ndt", "pcl_ndt", "rmse_mm"),
         "channels_time_vs_small_gicp": _ratio(rows, "channels_parallel", "small_gicp", "seconds"),
         "channels_rmse_vs_small_gicp": _ratio(rows, "channels_parallel", "small_gicp", "rmse_mm"),
-        "parallel_threads_vs_sequential": modes["threads"] / modes["sequential"],
-        "parallel_processes_vs_threads": modes["processes"] / modes["threads"],
+        "parallel_threads_vs_sequential": modes["threads"] / modes["sequential"] if modes else None,
+        "parallel_processes_vs_threads": modes["processes"] / modes["threads"] if modes else None,
         "scale_exponent_channels_parallel": _slope(rows, "channels_parallel"),
         "scale_exponent_multiscale_icp": _slope(rows, "multiscale_icp"),
         "scale_exponent_multiscale_ndt": _slope(rows, "multiscale_ndt"),
@@ -252,6 +274,7 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
             "python": platform.python_version(),
+            "load_average_at_start": load_at_start,
             "load_average_at_end": list(os.getloadavg()),
             "quick": quick,
             "pairs_per_condition": len(seeds),
@@ -259,7 +282,10 @@ def run(quick: bool, out: Path, progress: Callable[[int], None] | None = None, *
             "parallel_modes_seconds": modes,
             "pcl_binaries": pcl,
             "pcl_seconds_include": "process start, PCD read and write (PCL has no in-process Python API here)",
-            "peak_mb_method": "peak RSS above the pre-call RSS, psutil sampled every 5 ms (child RSS for PCL)",
+            "peak_mb_method": "peak RSS above the pre-call RSS, psutil sampled every 5 ms (child RSS for PCL); memory "
+            "the allocator already holds from earlier calls is not counted again, so repeated calls read low",
+            "cpu_seconds": cpu_seconds,
+            "wall_seconds_total": time.perf_counter() - t_start,
             "notes": notes,
             "errors": errors,
         },
