@@ -83,6 +83,10 @@ class FusionConfig(Config):
     trunc_spacing: float = Field(3.0, gt=0, description="residual truncation, in target point spacings")
     trunc_min_mm: float = Field(0.3, gt=0, description="residual truncation, at least this (mm)")
     plausible_ratio: float = Field(0.95, ge=0, le=1, description="inlier fraction vs the best's to shape the set")
+    # 0 by default: on the bench pairs a margin of 1e-3 or 3e-3 kept worse blends as often as better ones.
+    tie_margin: float = Field(
+        0.0, ge=0, description="relative residual difference below which the MLP's choice is kept (0: strict)"
+    )
     alpha_iterations: int = Field(4, ge=0, description="self-updating weight steps (the step halves each time)")
     alpha_step: float = Field(0.125, gt=0, le=0.5, description="first weight step")
     # Off by default: on sparse scans the residual's own minimum sits off the truth by more than the channels do
@@ -625,6 +629,11 @@ def epsilon_filter(
     if mask is not None:
         eval_pts = eval_pts[mask]
     start = min(scores, key=scores.get)
+    margin = config.tie_margin
+    # Within the residual's resolution the learned blend stands: the residual cannot rank what it cannot see
+    # (GICP at 0.0005 mm vs NDT at 0.006 mm on a clean pair score alike), the MLP was trained on the truth.
+    if "mlp" in scores and scores["mlp"] <= scores[start] * (1.0 + margin):
+        start = "mlp"
     T, best = candidates[start], scores[start]
     history = [best]
     evaluations = len(scores)
@@ -639,7 +648,7 @@ def epsilon_filter(
                 T_try = se3.interpolate(channels[0], channels[1], a)
                 s = surface.score(se3.apply(T_try, eval_pts))
                 evaluations += 1
-                if s < best - 1e-12:
+                if s < best * (1.0 - margin) - 1e-12:
                     T, best, alpha = T_try, s, a
             history.append(best)
             step /= 2
@@ -682,6 +691,8 @@ def epsilon_filter(
     finals = {"epsilon": T, start: candidates[start], **{g: candidates[g] for g in guard if g in candidates}}
     final_scores, check_mask = surface.common_scores(check_pts, finals)
     pick = min(final_scores, key=final_scores.get)
+    if final_scores["epsilon"] <= final_scores[pick] * (1.0 + margin):
+        pick = "epsilon"
     T_pick = finals[pick]
     T_pick = se3.make_T(se3.project_to_so3(T_pick[:3, :3]), T_pick[:3, 3])
     start_T = candidates[start]
