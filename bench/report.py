@@ -349,7 +349,7 @@ def table1(doc: Doc, coarse: BenchFile) -> None:
     rows = [[name, "paper", *(fmt(v, 7) for v in vals), "", ""] for name, vals in PAPER_TABLE1.items()]
     for (method, condition), rs in group(coarse.rows, "method", "condition").items():
         # Only the paper's own protocol compares with its figures (not, e.g., uniform SO(3) rotations).
-        same_protocol = "table1" in str(condition) or len({r.get("condition") for r in coarse.rows}) == 1
+        same_protocol = "table1" in str(condition) or len({_hashable(r.get("condition")) for r in coarse.rows}) == 1
         paper = PAPER_TABLE1.get(PAPER_NAME.get(method, "")) if same_protocol else None
         rmse_r = aggregate(rs, "rmse_r")
         rows.append(
@@ -818,7 +818,11 @@ def plot_attention(coarse: BenchFile, path: Path) -> bool:
     fig, axes = plt.subplots(1, len(y_keys), figsize=(5.5 * len(y_keys), 4.4), layout="constrained", squeeze=False)
     for ax, key in zip(axes[0], y_keys, strict=True):
         for label, es in group(entries, name_key, *extra_keys).items():
-            pts = sorted((_num(e.get(n_key)), _num(e.get(key))) for e in es if _num(e.get(n_key)) and _num(e.get(key)))
+            pts = sorted(
+                (_num(e.get(n_key)), _num(e.get(key)))
+                for e in es
+                if (_num(e.get(n_key)) or 0) > 0 and (_num(e.get(key)) or 0) > 0  # log axes
+            )
             if pts:
                 names = [str(label[0])] + [
                     f"{k} {v}" if k == "width" else str(v) for k, v in zip(extra_keys, label[1:], strict=True)

@@ -213,3 +213,29 @@ def test_report_reads_table_shaped_bench_files(tmp_path):
     assert "rotation_rmse_clean_le_0.1deg | True" in md and "ablation: fused_ge_better_fraction" not in md
     assert "fused_ge_better_fraction" in md
     assert "fused_vs_channels.png" in paths
+
+
+def test_no_bench_file_shape_makes_the_report_fail(tmp_path):
+    # Wrong types everywhere a value is expected: the report still builds ("never a crash").
+    rng = np.random.default_rng(1)
+    odd = [None, -1, float("nan"), "x", [], {}, {"a": [1]}, True, [1, 2], 1e7]
+    keys = ["method", "condition", "n_points", "rmse_mm", "seconds", "peak_mb", "rmse_r", "rot_rmse_deg", "icp_mm"]
+    for i in range(3):
+        d = tmp_path / f"b{i}"
+        d.mkdir()
+        for name in ("fine", "coarse", "medpnet", "flow"):
+            rows = [{k: odd[rng.integers(len(odd))] for k in keys} for _ in range(8)]
+            for r in rows[:4]:
+                r.update(method="multiscale_icp", condition="table3_rot10_clean", rmse_mm=0.01, n_points=1e4)
+            data = {
+                "rows": rows if i % 3 else odd[i],
+                "ablation": {"pairs": {"clean": rows}},
+                "attention": rows,
+                "table4": {"clean": {"medpnet": odd[i]}},
+                "machine": odd[i],
+                "started": odd[(i + 1) % len(odd)],
+                "ratios": {"r": odd[i]},
+            }
+            (d / f"{name}.json").write_text(json.dumps(data) if (i, name) != (2, "flow") else "[1, 2")
+        paths = report.build_report(d, d / "out")
+        assert "1.17245" in paths["report.md"].read_text()
