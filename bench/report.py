@@ -615,7 +615,7 @@ def plot_initial_pose(fine: BenchFile, path: Path) -> bool:
         ax.grid(True, which="both", alpha=0.3)
     _legend(axes[0], fontsize=7)
     fig.suptitle("Error vs initial pose (table 3 protocol)")
-    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    fig.get_layout_engine().set(rect=(0, 0.075, 1, 0.925))
     _footer(fig, "Measured: fine registration from clean pairs offset by a fixed rotation or translation", fine)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -653,7 +653,7 @@ def plot_noise(fine: BenchFile, path: Path) -> bool:
     ax.grid(True, which="both", alpha=0.3)
     _legend(ax, fontsize=7, ncols=2)
     ax.set_title("Error vs noise (table 2 protocol)")
-    fig.get_layout_engine().set(rect=(0, 0.06, 1, 0.94))
+    fig.get_layout_engine().set(rect=(0, 0.085, 1, 0.915))
     _footer(fig, "Measured: fine registration of clean and noisy pairs", fine)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -687,7 +687,7 @@ def plot_scale(fine: BenchFile, path: Path) -> bool:
         return False
     _legend(axes[0], fontsize=7)
     fig.suptitle("Time and memory vs number of points")
-    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    fig.get_layout_engine().set(rect=(0, 0.075, 1, 0.925))
     _footer(fig, "Measured: one pair per size, peak memory as the fine bench records it", fine)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -793,7 +793,7 @@ def plot_ablation(med: BenchFile, path: Path) -> bool:
     axes[1].set_ylabel(f"fused: {label}")
     for ax in axes:
         ax.grid(True, which="both", alpha=0.3)
-    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    fig.get_layout_engine().set(rect=(0, 0.075, 1, 0.925))
     _footer(fig, "Measured: the fusion ablation of the MEDPNet bench (below the dashed line: fusion helped)", med)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -835,7 +835,7 @@ def plot_attention(coarse: BenchFile, path: Path) -> bool:
         ax.grid(True, which="both", alpha=0.3)
         _legend(ax, fontsize=7)
     fig.suptitle("Efficient vs dot-product attention: cost vs number of points")
-    fig.get_layout_engine().set(rect=(0, 0.05, 1, 0.95))
+    fig.get_layout_engine().set(rect=(0, 0.075, 1, 0.925))
     _footer(fig, "Measured: the coarse bench's attention records", coarse)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -881,7 +881,9 @@ def build_report(
                 f"{bf.name}.json",
                 machine_text(bf.data.get("machine")) if bf.data else "",
                 bf.started() if bf.data else "",
-                f"{len(bf.rows)} rows" if bf.data else f"{NOT_MEASURED}: {bf.problem}",
+                (f"{len(bf.rows)} rows" if bf.rows else "read (no rows)")
+                if bf.data
+                else f"{NOT_MEASURED}: {bf.problem}",
             ]
             for bf in files.values()
         ],
