@@ -31,6 +31,10 @@ class InputError(ValueError):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
 
+    def __reduce__(self):
+        # Picklable, so a bad scan's error crosses Ray's process boundary unchanged.
+        return (InputError, (self.path, self.problem))
+
 
 @dataclass
 class Mesh:

@@ -166,3 +166,10 @@ def test_written_files_follow_the_umask(tmp_path, points):
     finally:
         os.umask(old)
     assert path.stat().st_mode & 0o777 == 0o644
+
+
+def test_input_error_pickles():
+    import pickle
+
+    e = pickle.loads(pickle.dumps(InputError("/x/a.ply", "the file is empty (0 bytes)")))
+    assert isinstance(e, InputError) and str(e) == "/x/a.ply: the file is empty (0 bytes)" and e.path == "/x/a.ply"
