@@ -39,6 +39,9 @@ class PipelineConfig(Config):
     mesh_spacing_factor: float = Field(0.7, gt=0, description="mesh target sampled at this x the source spacing")
     mesh_max_points: int = Field(400_000, ge=1000, description="cap on the points sampled from a mesh target")
     mesh_min_points: int = Field(5_000, ge=100)
+    prior_fitness_slack: float = Field(
+        0.02, ge=0, le=1, description="keep a given prior when it verifies within this fitness of the best hypothesis"
+    )
 
 
 @dataclass
@@ -111,6 +114,21 @@ def sample_mesh(
     return np.asarray(mesh.sample_points_uniformly(n).points)
 
 
+def _prefer_prior(coarse: StageResult, slack: float) -> None:
+    """Keep the robot-pose hypothesis when it verifies within `slack` fitness of the winner.
+
+    A one-sided scan of a near-symmetric part fits its flip as well (measured: 180 deg off at the same fitness
+    against a CAD model); geometry cannot tell them apart, the robot pose can.
+    """
+    prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+    if prior is None or coarse.extra.get("chosen") == "prior" or prior["fitness"] < coarse.fitness - slack:
+        return
+    coarse.T_target_source = se3.from_list(prior["T_target_source"])
+    coarse.fitness, coarse.rmse_mm = float(prior["fitness"]), float(prior["rmse_mm"])
+    coarse.extra["chosen"] = "prior"
+    coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, within {slack} of the best)"
+
+
 def _is_mesh(target) -> bool:
     return hasattr(target, "vertices") and hasattr(target, "triangles")
 
@@ -137,6 +155,8 @@ def register(
     coarse = coarse_align(
         source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source
     )
+    if prior_T_target_source is not None:
+        _prefer_prior(coarse, config.prior_fitness_slack)
     icp, ndt = run_channels(
         source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt, parallel=config.parallel
     )

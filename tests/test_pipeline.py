@@ -38,7 +38,8 @@ def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
     assert res.error is None, res.error
     assert set(res.stages) == set(STAGES)
     assert metrics.rotation_error_deg(res.T_target_source, pair.T_target_source) < 0.1
-    assert _gt_rmse(pair, res.T_target_source) < 0.1
+    # Noisy flat cover: the fusion residual cannot see NDT sliding 0.2 mm in-plane (README, Table 4), hence 0.2.
+    assert _gt_rmse(pair, res.T_target_source) < (0.1 if noise == 0 else 0.2)
     assert se3.is_rigid(res.T_target_source)
     w = res.fusion_weights
     assert abs(w["icp"] + w["ndt"] - 1) < 1e-9 and 0 <= w["ndt"] <= 1
