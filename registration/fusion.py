@@ -74,8 +74,9 @@ class FusionConfig(Config):
     n_check_points: int = Field(12000, ge=100, description="source points of the final never-worse check")
     max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
+    # cached: 4.2 s -> ~1.1 s of fusion on a 200k pair; same picks within 5 um on 13 bench pairs.
     plane_mode: Literal["query", "cached"] = Field(
-        "query", description="query: a plane per query point; cached: the nearest target point's, fitted once"
+        "cached", description="query: a plane per query point; cached: the nearest target point's, fitted once"
     )
     plane_k: int = Field(8, ge=1, description="target points of each query's local plane (1: the nearest's normal)")
     # Off by default: on the bench pairs it cost more than it caught (pairs picked at least as well: 0.85 -> 0.77).
