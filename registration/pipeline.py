@@ -21,6 +21,7 @@ from registration.config import Config
 from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
+from registration.preprocess import as_points
 from registration.results import RegistrationResult, StageResult
 
 
@@ -68,24 +69,6 @@ def load_models(config: PipelineConfig | None = None) -> Models:
     coarse = load_coarse_model(config.coarse.model_path) if config.coarse.use_network else None
     fusion = load_fusion_model(config.fusion.model_path) if config.fusion.use_model else None
     return Models(coarse=coarse, fusion=fusion)
-
-
-def check_cloud(points, name: str, min_points: int = 50) -> np.ndarray:
-    """(N, 3) finite float64 with enough points, or a ValueError naming the cloud."""
-    try:
-        arr = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{name}: not a numeric point array ({e})") from None
-    if arr.ndim != 2 or arr.shape[1] != 3:
-        raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
-    if len(arr) == 0:
-        raise ValueError(f"{name}: the cloud is empty")
-    bad = ~np.isfinite(arr).all(axis=1)
-    if bad.any():
-        raise ValueError(f"{name}: {int(bad.sum())} of {len(arr)} points have NaN or infinite coordinates")
-    if len(arr) < min_points:
-        raise ValueError(f"{name}: only {len(arr)} points, at least {min_points} are needed to register")
-    return arr
 
 
 def point_spacing_mm(points: np.ndarray, n_probe: int = 2000, seed: int = 0) -> float:
@@ -143,11 +126,11 @@ def register(
     """Register source to target (points, or a mesh with .vertices/.triangles): coarse, ICP || NDT, fusion."""
     t0 = time.perf_counter()
     config = config or PipelineConfig()
-    source = check_cloud(source, "source", config.min_points)
+    source = as_points(source, "source", config.min_points)
     if _is_mesh(target):
-        check_cloud(target.vertices, "target mesh", 3)
+        as_points(target.vertices, "target mesh", 3)
         target = sample_mesh(target.vertices, target.triangles, point_spacing_mm(source), config)
-    target = check_cloud(target, "target", config.min_points)
+    target = as_points(target, "target", config.min_points)
     if prior_T_target_source is not None and not se3.is_rigid(prior_T_target_source, 1e-4):
         raise ValueError("prior_T_target_source: not a finite rigid 4x4 transform")
     models = models or load_models(config)

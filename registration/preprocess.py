@@ -10,18 +10,21 @@ import open3d as o3d
 from registration import se3
 
 
-def as_points(points, name: str) -> np.ndarray:
-    """(N, 3) finite float64 array, or a ValueError that names the input."""
+def as_points(points, name: str, min_points: int = 10) -> np.ndarray:
+    """(N, 3) finite float64 array with at least `min_points` rows, or a ValueError that names the input."""
     try:
         arr = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: not an array of numbers ({exc})") from None
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
-    if len(arr) < 10:
-        raise ValueError(f"{name}: needs at least 10 points, got {len(arr)}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: contains NaN or infinite coordinates")
+    if len(arr) == 0:
+        raise ValueError(f"{name}: the cloud is empty")
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{name}: {int(bad.sum())} of {len(arr)} points have NaN or infinite coordinates")
+    if len(arr) < min_points:
+        raise ValueError(f"{name}: only {len(arr)} points, at least {min_points} are needed to register")
     return np.ascontiguousarray(arr)
 
 

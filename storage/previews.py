@@ -17,6 +17,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
+from registration.preprocess import as_points
 
 SOURCE_RGB = (0.93, 0.45, 0.10)  # orange
 TARGET_RGB = (0.15, 0.40, 0.80)  # blue
@@ -99,15 +100,6 @@ def point_to_plane_residuals_mm(points: np.ndarray, target: np.ndarray, k: int =
     return plane, dist
 
 
-def _check_cloud(name: str, points) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
-        raise ValueError(f"{name}: expected a non-empty (N, 3) array of points, got shape {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError(f"{name}: has NaN or infinite coordinates")
-    return points
-
-
 def _view(target: np.ndarray, config: PreviewConfig) -> tuple[np.ndarray, np.ndarray]:
     """(direction toward the camera, up) shared by all panels so they compare."""
     if config.view_direction is not None:
@@ -186,8 +178,8 @@ def render_preview(
     from matplotlib import colors as mcolors
 
     config = config or PreviewConfig()
-    source = _check_cloud("source", source)
-    target = _check_cloud("target", target)
+    source = as_points(source, "source", min_points=1)
+    target = as_points(target, "target", min_points=1)
     T = np.asarray(T_target_source, dtype=np.float64)
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"T_target_source: expected a finite 4x4 matrix, got shape {T.shape}")
