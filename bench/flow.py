@@ -83,7 +83,7 @@ def _first_serial(workdir: Path) -> str:
 def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None = None) -> dict:
     """Time N pairs through the flow (1 and 2 Ray CPUs) and through a plain loop; write the JSON to `out`."""
     from flows.runtime import prefect_api
-    from medpnet.commands.demo import write_day
+    from storage.datasets import write_inbox_day
 
     n_pairs = n_pairs or (4 if quick else 10)
     points = points or (30000 if quick else 60000)
@@ -91,7 +91,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
     try:
         inbox = workdir / "inbox"
-        write_day(inbox, DAY, n_pairs, 2, 7, points)
+        write_inbox_day(inbox, DAY, n_pairs, 2, 7, points)
         load0 = os.getloadavg()
         plain = _plain_loop(inbox, workdir)
         t0 = time.perf_counter()

@@ -183,6 +183,35 @@ def write_inbox_part(inbox: str | os.PathLike, day: date | str, sp: SynthPart, s
 # --- the contact sheet: every family rendered offscreen ------------------------------------------------------
 
 
+def write_inbox_day(
+    inbox: str | os.PathLike,
+    day: date,
+    n_parts: int,
+    n_views: int,
+    seed: int,
+    n_points: int,
+    noise_mm: float = 0.05,
+    station: str | None = None,
+) -> list[str]:
+    """Generate one production day of scans into the inbox layout; returns the part serials."""
+    from registration.synthetic.config import ScannerConfig, SynthConfig
+    from registration.synthetic.dataset import synth_part
+
+    # Seeded by the day too, so each day holds new scans (the same bytes would be skipped as done).
+    cfg = SynthConfig(
+        parts=n_parts,
+        views=n_views,
+        seed=seed * 100_000 + day.toordinal() % 100_000,
+        scanner=ScannerConfig(n_points=n_points, noise_mm=noise_mm),
+    )
+    serials = []
+    for i in range(n_parts):
+        sp = synth_part(cfg, i, base_stamp_ns=stamp_base_ns(day))
+        write_inbox_part(inbox, day, sp, station=station or cfg.station)
+        serials.append(sp.part_id)
+    return serials
+
+
 def _render_tiles(items, width: int, height: int) -> list[np.ndarray]:
     """Render (kind, geometry arrays) items with one Open3D offscreen renderer; RGB uint8 images."""
     import open3d as o3d

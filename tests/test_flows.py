@@ -166,9 +166,9 @@ def stack():
 
 def _write_day(inbox: Path, day: date, parts: int, seed: int, points: int = 8000) -> list[str]:
     """A production day of `parts` parts, two views each, in the inbox layout; returns the part serials."""
-    from medpnet.commands.demo import write_day
+    from storage.datasets import write_inbox_day
 
-    return write_day(inbox, day, parts, 2, seed, points)
+    return write_inbox_day(inbox, day, parts, 2, seed, points)
 
 
 def _seed_models(models_root: Path) -> None:

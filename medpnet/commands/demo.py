@@ -9,71 +9,6 @@ from pathlib import Path
 import typer
 
 
-def write_day(
-    inbox: Path, day: date, n_parts: int, n_views: int, seed: int, n_points: int, noise_mm: float = 0.05
-) -> list[str]:
-    """A generated production day in the inbox layout (synth's writer when present); returns the part serials."""
-    try:
-        from registration.synthetic.config import ScannerConfig as _Scanner
-        from registration.synthetic.config import SynthConfig
-        from registration.synthetic.dataset import synth_part
-        from storage.datasets import stamp_base_ns, write_inbox_part
-    except ImportError:  # the synth writer not installed: the same layout from make_part + scan_views below
-        synth_part = None
-    if synth_part is not None:
-        # Seeded by the day too, so each day holds new scans (same bytes would be skipped as done).
-        cfg = SynthConfig(
-            parts=n_parts,
-            views=n_views,
-            seed=seed * 100_000 + day.toordinal() % 100_000,
-            scanner=_Scanner(n_points=n_points, noise_mm=noise_mm),
-        )
-        serials = []
-        for i in range(n_parts):
-            sp = synth_part(cfg, i, base_stamp_ns=stamp_base_ns(day))
-            write_inbox_part(inbox, day, sp, station=cfg.station)
-            serials.append(sp.part_id)
-        return serials
-
-    import json
-
-    import numpy as np
-
-    from registration import se3
-    from registration.synthetic import FAMILIES, ScannerConfig, make_part, scan_views
-    from storage.clouds import atomic_path, write_points
-
-    T_tcp_sensor = se3.make_T(se3.rot_x(180.0), [0.0, 40.0, 120.0])  # hand-eye: scanner 120 mm past the flange
-    serials = []
-    for i in range(n_parts):
-        family = FAMILIES[(seed + i) % len(FAMILIES)]
-        rng = np.random.default_rng([seed, i, day.toordinal()])
-        part = make_part(family, int(rng.integers(1 << 31)))
-        views = scan_views(part, n_views, ScannerConfig(n_points=n_points, noise_mm=noise_mm), rng, min_overlap=0.85)
-        serial = f"{family.split('_')[0][:4].upper()}-{day:%Y%m%d}-{i:03d}"
-        part_dir = inbox / day.isoformat() / serial
-        for k, view in enumerate(views):
-            # The robot reports its TCP pose with its own error (about 0.2 deg and 0.5 mm here).
-            err = se3.make_T(se3.rotation_about_axis(se3.random_unit_vector(rng), 0.2), rng.normal(0, 0.3, 3))
-            T_world_tcp = view.T_world_sensor @ se3.invert(T_tcp_sensor) @ err
-            write_points(part_dir / f"view-{k}.ply", view.points)
-            pose = {
-                "part_serial": serial,
-                "station": "cell-1",
-                "family": family,
-                "view": k,
-                "stamp_ns": int((day.toordinal() * 86400 + 3600 * 8 + 60 * i + k) * 1e9),
-                "T_world_tcp": se3.as_list(T_world_tcp),
-                "T_tcp_sensor": se3.as_list(T_tcp_sensor),
-            }
-            with atomic_path(part_dir / f"view-{k}.pose.json") as tmp:
-                tmp.write_text(json.dumps(pose, indent=1))
-        with atomic_path(part_dir / "truth.json") as tmp:
-            tmp.write_text(json.dumps({"T_world_sensor": [se3.as_list(v.T_world_sensor) for v in views]}))
-        serials.append(serial)
-    return serials
-
-
 def _day_to_process(inbox: Path) -> tuple[date, bool]:
     """(the day to run, whether it must be generated): the inbox's latest day, else yesterday (the nightly's)."""
     days = []
@@ -113,6 +48,7 @@ def demo(
     from medpnet.progress import bar
     from medpnet.settings import load_settings
     from storage.catalog import Catalog
+    from storage.datasets import write_inbox_day
 
     console = Console()
     workdir = workdir.resolve()
@@ -121,7 +57,7 @@ def demo(
     day, generate = _day_to_process(inbox)
     if generate:
         console.print(f"generating {parts} parts x {views} views for {day} into {inbox}")
-        write_day(inbox, day, parts, views, seed, points)
+        write_inbox_day(inbox, day, parts, views, seed, points)
     n_pairs = len(rp.discover_pairs(inbox, day, day))
     console.print(f"nightly flow on {day}: {n_pairs} pairs (embedded Prefect API, Ray)")
 
