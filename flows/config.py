@@ -47,6 +47,9 @@ class FlowsConfig(Config):
     nightly_cron: str = Field("0 2 * * *", description="when `nightly` reprocesses yesterday's scans")
     retrain_fusion_cron: str = Field("0 3 * * 0", description="when `retrain-fusion` runs (weekly, Sunday 03:00)")
     retrain_coarse_cron: str = Field("0 4 1 * *", description="when `retrain-coarse` runs (monthly, the 1st, 04:00)")
+    previews: bool = Field(
+        True, description="render a before/after/residual PNG per pair, next to its archive and attached to it"
+    )
     task_retries: int = Field(1, ge=0, description="Prefect retries of a failed task (the only retry layer)")
     retry_delay_seconds: float = Field(2.0, ge=0, description="wait before a Prefect task retry")
     lost_pair_resubmits: int = Field(

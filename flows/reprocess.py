@@ -99,6 +99,7 @@ def run_spec(settings) -> RunSpec:
         catalog_path=str(storage.catalog_path),
         archive_root=str(storage.archive_root),
         lease_s=storage.lease_s,
+        previews=_section(settings, "flows", FlowsConfig).previews,
     )
 
 
@@ -264,6 +265,7 @@ def summarise(window: tuple[date, date], refs, skipped, outcomes, wall_s: float)
         "rmse_mm": col("rmse_mm"),
         "pair_seconds": col("seconds"),
         "wall_seconds": wall_s,
+        "previews": {k: m["preview_path"] for k, m in done.items() if m.get("preview_path")},
     }
 
 
@@ -286,6 +288,10 @@ def summary_markdown(s: dict) -> str:
         f"| residual RMSE (mm) | {_fmt(s['rmse_mm'], 4)} |",
         f"| seconds per pair (stages) | {_fmt(s['pair_seconds'], 2)} |",
     ]
+    if s.get("previews"):
+        # file:// links: the artifact is read on the machine (or share) that holds the archive.
+        lines += ["", "## Previews", ""]
+        lines += [f"- [{k}](file://{v})" for k, v in sorted(s["previews"].items())]
     if s["failures"]:
         lines += ["", "## Failed pairs", "", "| pair | error |", "| --- | --- |"]
         lines += [f"| {k} | {str(v).replace('|', '/')[:300]} |" for k, v in sorted(s["failures"].items())]

@@ -9,6 +9,7 @@ fingerprint + model versions), which also holds across nights, unlike Prefect's 
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
 import time
 from pathlib import Path
@@ -33,6 +34,7 @@ class RunSpec(BaseModel):
     catalog_path: str
     archive_root: str
     lease_s: float = 3600.0
+    previews: bool = False  # render a preview PNG per pair (next to the archive and as its attachment)
 
     def key(self, ref: PairRef):
         """The catalog key of a pair under this run's config and models."""
@@ -166,10 +168,13 @@ def pair_metrics(pair: PairData, result: RegistrationResult) -> dict:
 
 
 def archive_path(spec: RunSpec, ref: PairRef) -> Path:
-    """results/YYYY-MM-DD/<serial>/<k>-<k1>-<key>.mcap: the key in the name, so a new config never overwrites."""
+    """results/YYYY-MM-DD/<serial>/<k>-<k1>-<key>.mcap: the whole key in the name, so a new config or a newly
+    promoted model never overwrites an older result."""
     date, serial, views = ref.pair_id.split("/")
-    tag = spec.key(ref).as_tuple()
-    return Path(spec.archive_root) / "results" / date / serial / f"{views}-{tag[0][:8]}{tag[1][:8]}-{tag[2][:8]}.mcap"
+    src, tgt, fingerprint, versions = spec.key(ref).as_tuple()
+    models = hashlib.sha256(versions.encode()).hexdigest()[:8]
+    name = f"{views}-{src[:8]}{tgt[:8]}-{fingerprint[:8]}-{models}.mcap"
+    return Path(spec.archive_root) / "results" / date / serial / name
 
 
 @stage_task("archive")
@@ -222,12 +227,23 @@ def archive_task(
     if result.error:
         stats["error"] = result.error
     t0 = time.perf_counter()
+    attachments = {}
+    if spec.previews:
+        from storage.previews import preview_path, render_preview
+
+        try:
+            png = render_preview(pair.source, pair.target, result.T_target_source, out_png=preview_path(path))
+            attachments["preview.png"] = png
+            stats["preview_path"] = str(preview_path(path))
+        except Exception as exc:  # a picture is never worth failing a registered pair for
+            stats["preview_error"] = f"{type(exc).__name__}: {exc}"
     write_result_archive(
         path,
         result,
         pair.source,
         pair.target,
         config_json=spec.pipeline_config,
+        attachments=attachments,
         metrics=stats,
         pair={
             "pair_id": pair.ref.pair_id,

@@ -274,14 +274,18 @@ def test_served_backfill_form_run_through_the_api_lands_in_catalog_and_archive(s
     done = [r for r in others if r.status == "done"]
     assert done, [(r.pair_id, r.error) for r in others]
     for r in done:
-        result, *_ = read_result_archive(r.archive_path)
+        result, _, _, _, attachments = read_result_archive(r.archive_path)
         assert result.stages.keys() >= {"coarse", "icp", "ndt", "fused"}
+        # The pair's preview: next to the archive and inside it, the same PNG.
+        png = Path(r.metrics["preview_path"]).read_bytes()
+        assert png.startswith(b"\x89PNG") and attachments["preview.png"] == png
         assert result.T_target_source == pytest.approx(np.array(r.metrics["T_target_source"]), abs=1e-12)
         assert r.metrics["rotation_error_deg"] < 2.0 and r.metrics["translation_error_mm"] < 5.0
     with get_client(sync_client=True) as client:
         art = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[ARTIFACT_KEY])))
     text = "\n".join(a.data for a in art)
     assert corrupt.pair_id in text and "truncated" in text
+    assert "## Previews" in text and done[0].metrics["preview_path"] in text
 
     _stop(serve)  # SIGTERM, as a restart does: the schedules must stay active
     assert not _deployment(api, "reprocess/nightly")["paused"]
