@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import ctypes
 import gc
-import json
 import threading
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bench.common import write_results
 from registration import metrics
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
@@ -222,9 +222,4 @@ def run(quick: bool, out: Path, progress=None) -> dict:
         "torch_threads": torch.get_num_threads(),
     }
     torch.set_num_threads(threads_before)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out)
-    return result
+    return write_results(out, result)

@@ -10,7 +10,6 @@ Each row is one (method, condition): errors are the mean over the condition's pa
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import threading
@@ -23,6 +22,7 @@ import numpy as np
 import psutil
 
 from bench import peers
+from bench.common import write_results
 from registration import metrics, se3
 from registration.channels import run_channels
 from registration.icp import multiscale_icp
@@ -291,9 +291,4 @@ def run(
         },
         "started": started,
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(out.suffix + ".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(out)
-    return result
+    return write_results(out, result)

@@ -9,7 +9,6 @@ worker start-up; start-up is reported separately. Overhead = flow wall / plain w
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import shutil
@@ -17,6 +16,8 @@ import tempfile
 import time
 from datetime import date
 from pathlib import Path
+
+from bench.common import write_results
 
 DAY = date(2026, 11, 30)
 
@@ -124,7 +125,4 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
             "note": "2 cores shared with other engineers' jobs: timings are noisy",
         },
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+    return write_results(out, result)

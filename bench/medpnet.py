@@ -13,7 +13,6 @@ run, the fused stage with each channel (GT point RMSE), and the end-to-end time 
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from datetime import UTC, datetime
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from bench.common import write_results
 from registration import metrics, se3
 
 RECALL_ROT_DEG = 1.0
@@ -259,10 +259,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "targets": targets,
         "per_pair": per_pair,
     }
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    return result
+    return write_results(out, result)
 
 
 def _end_to_end(config, models, n: int) -> dict:
