@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import json
 from pathlib import Path
 
@@ -15,9 +16,15 @@ OUT = typer.Option(..., "--out", help="Where to write the JSON results.")
 
 
 def _run(name: str, quick: bool, out: Path, **kwargs) -> None:
-    # Each bench module exposes run(quick: bool, out: Path, **kwargs) -> dict and writes `out` itself.
+    # Each bench module exposes run(quick: bool, out: Path, **kwargs) -> dict and writes `out` itself;
+    # those whose run() takes `progress` advance the bar per measurement, the others show elapsed time.
+    from medpnet.progress import bar
+
     module = importlib.import_module(f"bench.{name}")
-    result = module.run(quick=quick, out=out, **kwargs)
+    with bar(f"bench {name}", None) as advance:
+        if "progress" in inspect.signature(module.run).parameters:
+            kwargs["progress"] = advance
+        result = module.run(quick=quick, out=out, **kwargs)
     typer.echo(json.dumps(result.get("ratios", {}), indent=2))
     typer.echo(f"wrote {out}")
 
