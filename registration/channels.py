@@ -76,8 +76,8 @@ def run_channels(
     if not parallel:
         results = []
         for method, fn, cfg in (
-            ("multiscale_icp", icp_mod._run, icp_config),
-            ("multiscale_ndt", ndt_mod._run, ndt_config),
+            ("multiscale_icp", icp_mod.align_prepared, icp_config),
+            ("multiscale_ndt", ndt_mod.align_prepared, ndt_config),
         ):
             try:
                 results.append(fn(p, cfg))
@@ -93,8 +93,8 @@ def run_channels(
     else:
         pool = _thread_pool()
         futures = [
-            ("multiscale_icp", pool.submit(icp_mod._run, p, icp_config)),
-            ("multiscale_ndt", pool.submit(ndt_mod._run, p, ndt_config)),
+            ("multiscale_icp", pool.submit(icp_mod.align_prepared, p, icp_config)),
+            ("multiscale_ndt", pool.submit(ndt_mod.align_prepared, p, ndt_config)),
         ]
     out = []
     for method, fut in futures:

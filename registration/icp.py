@@ -19,7 +19,15 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, prepare, pyramid_voxels, random_subset, subset_spacing_mm, to_cloud
+from registration.preprocess import (
+    Prepared,
+    prepare,
+    pyramid_voxels,
+    random_subset,
+    run_guarded,
+    subset_spacing_mm,
+    to_cloud,
+)
 from registration.results import StageResult
 
 reg = o3d.pipelines.registration
@@ -101,13 +109,12 @@ def _motion(T_a: np.ndarray, T_b: np.ndarray, extent: float) -> float:
 def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig | None = None) -> StageResult:
     """Coarse-to-fine ICP of source onto target, seeded with init_T_target_source; never raises for a bad pair."""
     config = config or ICPConfig()
-    p = prepare(source, target, init_T_target_source)
-    t0 = time.perf_counter()
-    try:
-        return _run(p, config)
-    except (np.linalg.LinAlgError, FloatingPointError, MemoryError, IndexError, ValueError) as exc:
-        return StageResult("multiscale_icp", p.init_T_target_source, seconds=time.perf_counter() - t0,
-                           message=f"ICP failed: {type(exc).__name__}: {exc}")  # fmt: skip
+    return align_prepared(prepare(source, target, init_T_target_source), config)
+
+
+def align_prepared(p: Prepared, config: ICPConfig) -> StageResult:
+    """The channel on an already prepared pair (run_channels prepares once for both); never raises for a bad pair."""
+    return run_guarded("multiscale_icp", "ICP", p, _run, config)
 
 
 def _run(p: Prepared, config: ICPConfig) -> StageResult:

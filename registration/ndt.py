@@ -21,7 +21,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, prepare, random_subset, subset_spacing_mm, voxel_keys
+from registration.preprocess import Prepared, prepare, random_subset, run_guarded, subset_spacing_mm, voxel_keys
 from registration.results import StageResult
 
 _NEIGHBOURS7 = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
@@ -242,14 +242,12 @@ def _optimise_level(grid: CellGrid, src: np.ndarray, T: np.ndarray, neighbours: 
 def multiscale_ndt(source, target, init_T_target_source=None, config: NDTConfig | None = None) -> StageResult:
     """Coarse-to-fine NDT of source onto target, seeded with init_T_target_source; never raises for a bad pair."""
     config = config or NDTConfig()
-    p = prepare(source, target, init_T_target_source)
-    t0 = time.perf_counter()
-    try:
-        return _run(p, config)
-    except (np.linalg.LinAlgError, FloatingPointError, MemoryError, IndexError, ValueError) as exc:
-        # A degenerate pair (e.g. every cell too sparse) is a failed registration, not a crash.
-        return StageResult("multiscale_ndt", p.init_T_target_source, seconds=time.perf_counter() - t0,
-                           message=f"NDT failed: {type(exc).__name__}: {exc}")  # fmt: skip
+    return align_prepared(prepare(source, target, init_T_target_source), config)
+
+
+def align_prepared(p: Prepared, config: NDTConfig) -> StageResult:
+    """The channel on an already prepared pair (run_channels prepares once for both); never raises for a bad pair."""
+    return run_guarded("multiscale_ndt", "NDT", p, _run, config)
 
 
 def _run(p: Prepared, config: NDTConfig) -> StageResult:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
 
 from registration import se3
+from registration.results import StageResult
 
 
 def as_points(points, name: str, min_points: int = 10) -> np.ndarray:
@@ -175,3 +178,17 @@ def density_mask(points: np.ndarray, voxel: float, min_points: int) -> np.ndarra
     slot = ((keys.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(64 - bits)).astype(np.int64)
     counts = np.bincount(slot, minlength=1 << bits)
     return counts[slot] >= min_points
+
+
+# What a degenerate pair (every cell too sparse, a singular system, no correspondences) raises inside a channel.
+CHANNEL_FAILURES = (np.linalg.LinAlgError, FloatingPointError, MemoryError, IndexError, ValueError)
+
+
+def run_guarded(method: str, label: str, p: Prepared, run: Callable, config) -> StageResult:
+    """run(p, config), with a degenerate pair turned into a not-converged result instead of an exception."""
+    t0 = time.perf_counter()
+    try:
+        return run(p, config)
+    except CHANNEL_FAILURES as exc:
+        return StageResult(method, p.init_T_target_source, seconds=time.perf_counter() - t0,
+                           message=f"{label} failed: {type(exc).__name__}: {exc}")  # fmt: skip
