@@ -59,8 +59,6 @@ def test_register_one_pair_writes_the_contract_json(pair_files, tmp_path):
     back = read_result_archive(archive)  # the MCAP holds the same result and every stage's transform
     np.testing.assert_allclose(back.result.T_target_source, T)
     assert {"coarse", "icp", "ndt", "fused"} <= set(back.stage_transforms)
-    png = archive.with_suffix(".png").read_bytes()  # the preview, next to the archive and attached to it
-    assert png.startswith(b"\x89PNG") and back.attachments["preview.png"] == png
 
 
 def test_config_file_from_config_dump_is_used(pair_files, tmp_path):

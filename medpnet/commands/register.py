@@ -199,22 +199,12 @@ def _main(source, target, out, config, archive, pairs, quiet, debug) -> int:
         from storage.mcap_archive import write_result_archive
 
         tgt_arr = tgt_pts if not hasattr(tgt_pts, "vertices") else tgt_pts.vertices
-        attachments = {}
-        try:  # the preview goes next to the archive and inside it; a picture never fails the pair
-            from storage.previews import preview_path, render_preview
-
-            attachments["preview.png"] = render_preview(
-                src_pts, tgt_arr, result.T_target_source, out_png=preview_path(archive)
-            )
-        except Exception as exc:
-            typer.echo(f"warning: no preview for {archive}: {type(exc).__name__}: {exc}", err=True)
         write_result_archive(
             archive,
             result,
             src_pts,
             tgt_arr,
             config_json=settings.pipeline.model_dump(mode="json"),
-            attachments=attachments,
             pair={"source": str(source), "target": str(target)},
         )
     typer.echo(_summary(f"{source} -> {target}", result))
