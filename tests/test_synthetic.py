@@ -46,6 +46,12 @@ def test_parts_are_watertight_with_the_expected_holes(family):
         assert np.isclose(np.ptp(part.vertices, axis=0).max(), part.params["size_mm"])
 
 
+def test_short_pump_body_narrows_its_stubs():
+    # Seed 286265377 draws a body too short for its stub radius; it used to raise "high - low < 0".
+    part = make_part("pump_body", 286265377)
+    assert part.params["genus"] == part.params["expected_genus"]
+
+
 def test_part_size_and_seed():
     a, b = make_part("bracket", 4, size_mm=250.0), make_part("bracket", 4, size_mm=250.0)
     assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.triangles, b.triangles)

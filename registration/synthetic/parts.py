@@ -165,6 +165,9 @@ def _pump_body(rng: np.random.Generator) -> tuple[mf.Manifold, dict]:
         a = math.radians(rot0 + 90.0 * q)
         rs = rng.uniform(0.3, 0.42) * Rb
         z_top = Hb - (tf if top_flange else 0)
+        # A short body cannot hold a wide stub between its flanges: narrow the stub until it fits.
+        if 3 * rs > z_top - tf - 8:
+            rs = 0.95 * (z_top - tf - 8) / 3
         zc = rng.uniform(tf + 1.5 * rs + 4, z_top - 1.5 * rs - 4)
         Ls = rng.uniform(25, 50)
         reach = Rb + Ls
