@@ -19,7 +19,7 @@ from registration import icp as icp_mod
 from registration import ndt as ndt_mod
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
-from registration.preprocess import prepare
+from registration.preprocess import Prepared, prepare
 from registration.results import StageResult
 
 _threads: ThreadPoolExecutor | None = None
@@ -63,14 +63,19 @@ def run_channels(
     ndt_config: NDTConfig | None = None,
     parallel: bool = True,
     mode: Literal["threads", "processes"] = "threads",
+    prepared: Prepared | None = None,
 ) -> tuple[StageResult, StageResult]:
     """(icp, ndt) results for one pair, both seeded with init_T_target_source; a failing channel never raises.
 
     Bad input (wrong shape, NaN, a non-rigid init) raises ValueError naming it, before either channel runs.
+    `prepared` (the same pair, already prepared, e.g. by the coarse stage) is reused instead of preparing again.
     """
     icp_config = icp_config or ICPConfig()
     ndt_config = ndt_config or NDTConfig()
-    p = prepare(source, target, init_T_target_source)
+    if prepared is not None:
+        p = prepared.with_init(init_T_target_source)
+    else:
+        p = prepare(source, target, init_T_target_source)
     init = p.init_T_target_source
     t0 = time.perf_counter()
     if not parallel:

@@ -71,21 +71,31 @@ def _kernel(name: str, scale: float):
 
 
 def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noise_mm: float | None, gicp: bool):
-    """(source, target, voxel) Open3D clouds for one level; the target has normals.
+    """(source, target, voxel) Open3D clouds for one level; the target has normals. Cached on `p`.
 
     The finest level uses random subsets of the raw clouds: a voxel centroid on a curved surface sits
     off the surface by about voxel^2 / 8R, a random raw point does not, so that level carries no
     sampling bias. Its "voxel" is the subset's own point spacing.
     """
     if final:
+        n_final = len(p.target) if config.final_target_points <= 0 else min(len(p.target), config.final_target_points)
+        voxel = p.spacing_mm * np.sqrt(len(p.target) / n_final)
+        radius = max(2.5 * voxel, 4.0 * (noise_mm or 0.0))
+    else:
+        radius = 2.5 * voxel
+    key = ("icp", final, round(voxel, 9), round(radius, 9), gicp, config.normals_max_nn,
+           config.final_target_points, config.final_source_points, config.seed)  # fmt: skip
+    source, target = p.cached_clouds(key, lambda: _make_level_clouds(p, voxel, final, config, radius, gicp))
+    return source, target, voxel
+
+
+def _make_level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, radius: float, gicp: bool):
+    if final:
         tgt = random_subset(p.target, config.final_target_points, config.seed)
         src = random_subset(p.source, config.final_source_points, config.seed + 1)
-        voxel = p.spacing_mm * np.sqrt(len(p.target) / len(tgt))
-        radius = max(2.5 * voxel, 4.0 * (noise_mm or 0.0))
     else:
         tgt = p.level("target", voxel)[0]
         src = p.level("source", voxel)[0]
-        radius = 2.5 * voxel
     source, target = to_cloud(src), to_cloud(tgt)
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=config.normals_max_nn)
     target.estimate_normals(search)
@@ -97,7 +107,7 @@ def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noi
             n = np.asarray(cloud.normals)
             cov = np.eye(3)[None] - (1.0 - _GICP_EPS) * n[:, :, None] * n[:, None, :]
             cloud.covariances = o3d.utility.Matrix3dVector(cov)
-    return source, target, voxel
+    return source, target
 
 
 def _motion(T_a: np.ndarray, T_b: np.ndarray, extent: float) -> float:

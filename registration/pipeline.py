@@ -21,7 +21,7 @@ from registration.config import Config
 from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
-from registration.preprocess import as_points
+from registration.preprocess import as_points, prepare
 from registration.results import RegistrationResult, StageResult
 
 
@@ -135,14 +135,19 @@ def register(
         raise ValueError("prior_T_target_source: not a finite rigid 4x4 transform")
     models = models or load_models(config)
 
+    # One preparation (stray removal, scale, voxel levels with normals) serves the coarse verification and
+    # both fine channels.
+    prepared = prepare(source, target, None)
     coarse = coarse_align(
-        source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source
-    )
+        source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source,
+        prepared=prepared,
+    )  # fmt: skip
     if prior_T_target_source is not None:
         _prefer_prior(coarse, config.prior_fitness_slack)
     icp, ndt = run_channels(
-        source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt, parallel=config.parallel
-    )
+        source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
+        parallel=config.parallel, prepared=prepared,
+    )  # fmt: skip
     fused = fuse_transforms(source, target, icp, ndt, config.fusion, model=models.fusion)
 
     error = None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -114,6 +115,22 @@ class Prepared:
     spacing_mm: float  # target mean point spacing
     stray_removed: tuple[int, int] = (0, 0)  # (source, target) points dropped as stray returns
     _levels: dict = field(default_factory=dict, repr=False)
+    # Open3D clouds per level (normals estimated): not picklable, so dropped when the pair is sent to a worker.
+    _clouds: dict = field(default_factory=dict, repr=False)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_clouds": {}}
+
+    def with_init(self, init_T_target_source: np.ndarray) -> Prepared:
+        """The same pair seeded with another initial guess, sharing the level caches (no second preparation)."""
+        init = as_transform(init_T_target_source, "init_T_target_source")
+        return dataclasses.replace(self, init_T_target_source=init)
+
+    def cached_clouds(self, key: tuple, make: Callable) -> tuple:
+        """make() once per key: level clouds depend on the pair and the level, never on the initial guess."""
+        if key not in self._clouds:
+            self._clouds[key] = make()
+        return self._clouds[key]
 
     def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
         """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""

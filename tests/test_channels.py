@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from registration import metrics, se3
 from registration.channels import run_channels
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
+from registration.preprocess import prepare
 from registration.synthetic import make_pair
 
 OFFSET = {"rotation": "fixed", "rotation_deg": 10.0, "translation": "fixed", "translation_mm": 50.0}
@@ -35,6 +38,21 @@ def test_parallel_equals_sequential(pair):
     b = run_channels(pair.source, pair.target, init, parallel=False)
     for x, y in zip(a, b, strict=True):
         assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-3
+
+
+def test_a_prepared_pair_is_reused_and_gives_the_same_answer(pair):
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    p = prepare(pair.source, pair.target, None)
+    fresh = run_channels(pair.source, pair.target, init, parallel=False)
+    reused = run_channels(pair.source, pair.target, init, parallel=False, prepared=p)
+    assert p._clouds, "the ICP level clouds were cached on the shared preparation"
+    again = run_channels(pair.source, pair.target, init, parallel=False, prepared=p)
+    for x, y, z in zip(fresh, reused, again, strict=True):
+        assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-6
+        assert metrics.gt_point_rmse_mm(pair.clean_source, y.T_target_source, z.T_target_source) < 1e-9
+    # A prepared pair goes to Ray workers by pickle: the Open3D clouds stay behind, the voxel levels travel.
+    back = pickle.loads(pickle.dumps(p.with_init(init)))
+    assert back._clouds == {} and back._levels and np.array_equal(back.init_T_target_source, init)
 
 
 def test_configs_reach_the_channels(pair):

@@ -15,7 +15,8 @@ from registration import se3
 from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
-from registration.icp import ICPConfig, multiscale_icp
+from registration.icp import ICPConfig, align_prepared
+from registration.preprocess import Prepared, prepare
 from registration.results import StageResult
 
 
@@ -49,11 +50,14 @@ def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 class _Verifier:
-    """A short, cheap `multiscale_icp` (two voxel levels, no raw final level) that refines and scores a hypothesis."""
+    """A short, cheap `multiscale_icp` (two voxel levels, no raw final level) that refines and scores a hypothesis.
 
-    def __init__(self, source: np.ndarray, target: np.ndarray, config: CoarseConfig, voxel: float | None = None):
-        self.voxel = voxel or pair_voxel_mm(target, config.verify_points)
-        self.source, self.target = source, target
+    Every hypothesis shares one prepared pair, so the voxel levels and their normals are built once, not per guess.
+    """
+
+    def __init__(self, prepared: Prepared, config: CoarseConfig, voxel: float | None = None):
+        self.voxel = voxel or pair_voxel_mm(prepared.target, config.verify_points)
+        self.prepared = prepared
         self.icp = ICPConfig(
             method="point_to_plane",
             final_method="same",
@@ -67,7 +71,7 @@ class _Verifier:
         )
 
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
-        r = multiscale_icp(self.source, self.target, T, self.icp)
+        r = align_prepared(self.prepared.with_init(T), self.icp)
         return r.T_target_source, float(r.fitness), float(r.rmse_mm)
 
 
@@ -95,15 +99,18 @@ def coarse_align(
     config: CoarseConfig | None = None,
     model: CoarseModel | None = None,
     prior_T_target_source: np.ndarray | None = None,
+    prepared: Prepared | None = None,
 ) -> StageResult:
-    """Coarse T_target_source: the best-verified of the network, fallback, prior, identity and centroid guesses."""
+    """Coarse T_target_source: the best-verified of the network, fallback, prior, identity and centroid guesses.
+
+    `prepared` (from `registration.preprocess.prepare` on the same clouds) skips a second preparation; the
+    pipeline passes the one its fine channels reuse.
+    """
     config = config or CoarseConfig()
     t0 = time.perf_counter()
-    source, target = np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)
-    for name, pts in (("source", source), ("target", target)):
-        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10 or not np.all(np.isfinite(pts)):
-            raise ValueError(f"{name}: expected a finite (N, 3) cloud with N >= 10, got shape {pts.shape}")
-    verify = _Verifier(source, target, config)
+    p = prepared if prepared is not None else prepare(source, target, None)
+    source, target = p.source, p.target
+    verify = _Verifier(p, config)
     hypotheses: list[dict] = []
     timings: dict[str, float] = {}
 
@@ -153,7 +160,7 @@ def coarse_align(
     top = max(h["fitness"] for h in hypotheses)
     finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
     if len(finalists) > 1 and config.fine_factor > 1:
-        fine = _Verifier(source, target, config, voxel=verify.voxel / config.fine_factor)
+        fine = _Verifier(p, config, voxel=verify.voxel / config.fine_factor)
         t = time.perf_counter()
         for h in finalists:
             T_f, f_fit, f_rmse = fine(se3.from_list(h["T_target_source"]))
