@@ -6,6 +6,7 @@ Pure pydantic (no prefect import), so `medpnet config dump` stays fast.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field
 
@@ -33,6 +34,12 @@ class FlowsConfig(Config):
 
     inbox: Path = Field(
         Path("inbox"), description="the scanner cells' inbox (YYYY-MM-DD/<serial>/view-k.ply); relative = under workdir"
+    )
+    sources: list[Literal["inbox", "sensor_logs"]] = Field(
+        default_factory=lambda: ["inbox", "sensor_logs"],
+        min_length=1,
+        description="where the reprocess flow finds scans: the inbox and/or the sensor logs "
+        "(ARCHIVE/sensor/YYYY-MM-DD/<serial>.mcap); a part in both is read from the inbox",
     )
     prefect_api_url: str | None = Field(
         None, description="Prefect API to report to; None = PREFECT_API_URL, else a local server started for the run"

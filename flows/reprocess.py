@@ -1,5 +1,8 @@
 """The nightly reprocess flow (also the backfill): discover a window of scans, skip done pairs, run the rest on Ray.
 
+Scans come from the inbox and from the sensor logs (`medpnet ingest`'s ARCHIVE/sensor/YYYY-MM-DD/<serial>.mcap);
+`flows.sources` picks them.
+
 Per pair: load -> coarse -> (ICP || NDT, two Ray tasks at once) -> fuse -> archive + catalog. A pair that
 fails is recorded in the catalog and the run's artifact; the batch goes on. A pair whose Ray worker or
 node died (a crash, which Prefect's task retries do not see) is resubmitted, up to `lost_pair_resubmits`.
@@ -22,7 +25,7 @@ from pydantic import BaseModel, Field
 
 from flows.config import FlowsConfig
 from flows.runtime import settings_task_runner
-from tasks.pairs import PairRef, discover_pairs
+from tasks.pairs import PairRef, discover_all
 from tasks.stages import RunSpec, archive_task, coarse_task, fuse_task, icp_task, load_pair_task, ndt_task
 
 ARTIFACT_KEY = "reprocess-summary"
@@ -69,6 +72,22 @@ def _settings(workdir: str | None):
 
 def _section(settings, name: str, default_factory):
     return getattr(settings, name, None) or default_factory()
+
+
+def discover(settings, first: date, last: date, part_serials=None, families=None) -> list[PairRef]:
+    """The window's pairs from the configured sources: the inbox, then sensor logs of parts not in the inbox."""
+    from storage.clouds import InputError
+    from storage.config import StorageConfig
+
+    config: FlowsConfig = _section(settings, "flows", FlowsConfig)
+    inbox = config.inbox if config.inbox.is_absolute() else Path(settings.workdir) / config.inbox
+    archive_root = _section(settings, "storage", StorageConfig).resolved(settings.workdir).archive_root
+    inbox = inbox if "inbox" in config.sources else None
+    archive_root = archive_root if "sensor_logs" in config.sources else None
+    if not (inbox and inbox.is_dir()) and not (archive_root and (archive_root / "sensor").is_dir()):
+        where = " or ".join(str(p) for p in (inbox, archive_root and archive_root / "sensor") if p)
+        raise InputError(where, "no such inbox or sensor-log folder")
+    return discover_all(inbox, archive_root, first, last, part_serials, families)
 
 
 def run_spec(settings) -> RunSpec:
@@ -313,8 +332,7 @@ def reprocess(window: ReprocessWindow = ReprocessWindow(), workdir: str | None =
     config: FlowsConfig = _section(settings, "flows", FlowsConfig)
     today = datetime.now(ZoneInfo(config.timezone)).date()
     first, last = window.resolve(today)
-    inbox = config.inbox if config.inbox.is_absolute() else Path(settings.workdir) / config.inbox
-    refs = discover_pairs(inbox, first, last, window.part_serials or None, window.families or None)
+    refs = discover(settings, first, last, window.part_serials or None, window.families or None)
     spec = run_spec(settings)
     catalog = Catalog(spec.catalog_path, lease_s=spec.lease_s)
     todo, skipped = claim_pairs(catalog, spec, refs, window.force, _owner())

@@ -529,6 +529,35 @@ def read_sensor_log(path: str | os.PathLike, recover: bool = False) -> SensorLog
     )
 
 
+def read_sensor_log_scan(path: str | os.PathLike) -> dict[str, Any]:
+    """A sensor log's 'scan' record (part_serial, station, family, scan_date, n_views, view_hashes), points unread.
+
+    Reads the summary's metadata index; a file cut before its summary is read from the start as far as it goes.
+    ArchiveError when the record cannot be found or is malformed.
+    """
+    from mcap.reader import make_reader
+
+    path = Path(path)
+    scan = None
+    try:
+        with open(path, "rb") as f:
+            scan = next((dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "scan"), None)
+    except Exception:  # no summary, a cut file, not an MCAP at all: the record-by-record read below says which
+        scan = None
+    if scan is None:
+        c = _scan(path, recover=True)
+        scan = c.metadata.get("scan")
+        if scan is None:
+            why = c.damage or "no 'scan' metadata: not a medpnet sensor log"
+            raise ArchiveError(path, f"cannot read the log's scan record ({why})")
+    try:
+        n_views = int(scan.get("n_views", "0"))
+        hashes = json.loads(scan.get("view_hashes", "[]"))
+    except ValueError as e:
+        raise ArchiveError(path, f"malformed scan record ({e})") from None
+    return {**scan, "n_views": n_views, "view_hashes": [str(h) for h in hashes] if isinstance(hashes, list) else []}
+
+
 # --- result archives -------------------------------------------------------------------------
 
 

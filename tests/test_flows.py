@@ -1,7 +1,8 @@
 """The flows on a real Prefect server and a real two-node Ray cluster, both on loopback (one of each per module).
 
-Order matters and is fixed by the file: the served backfill (schema, catalog, archive, a corrupt scan), then the
-flow killed mid-run and rerun, then the Ray worker node killed mid-batch (which leaves the cluster one node short).
+Order matters and is fixed by the file: the served backfill (schema, catalog, archive, a corrupt scan), then pairs
+discovered from sensor logs (a corrupt log), then the flow killed mid-run and rerun, then the Ray worker node killed
+mid-batch (which leaves the cluster one node short).
 """
 
 from __future__ import annotations
@@ -289,6 +290,44 @@ def test_served_backfill_form_run_through_the_api_lands_in_catalog_and_archive(s
 
     _stop(serve)  # SIGTERM, as a restart does: the schedules must stay active
     assert not _deployment(api, "reprocess/nightly")["paused"]
+
+
+def test_sensor_logs_in_the_window_run_through_the_flow(stack, api):
+    """Scans that reach the archive as sensor logs only (a cell's inbox ingested, then cleaned) are discovered by
+    the date window and registered; a corrupt log fails only its own pair."""
+    from flows.reprocess import reprocess
+    from storage.mcap_archive import read_result_archive
+    from storage.mcap_ingest import ingest, sensor_log_path
+
+    day = date(2026, 12, 4)
+    work = stack.root / "work"
+    cell = stack.root / "cell-inbox"
+    serials = _write_day(cell, day, parts=3, seed=44)
+    report = ingest(cell, work / "archive")  # the real writer: per-view points and robot poses
+    assert len(report.written) == 3 and not report.failed, report
+    shutil.rmtree(cell)
+    bad = sensor_log_path(work / "archive", day, serials[2])
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size * 2 // 3])  # a log cut off mid-copy
+
+    summary = reprocess(window=ReprocessWindow(date_from=day), workdir=str(work))
+    rows = {r.pair_id: r for r in _rows(stack, day)}
+    assert sorted(rows) == sorted(f"{day}/{s}/0-1" for s in serials)
+    corrupt = rows[f"{day}/{serials[2]}/0-1"]
+    assert corrupt.status == "failed" and str(bad) in corrupt.error and "truncated" in corrupt.error, corrupt.error
+    others = [r for r in rows.values() if r is not corrupt]
+    assert all(r.status == "done" or r.error.startswith("fuse: ") for r in others), [r.error for r in others]
+    done = [r for r in others if r.status == "done"]
+    assert done and summary["done"] == len(done) and summary["failed"] == 3 - len(done)
+    assert corrupt.pair_id in summary["failures"]
+    for r in done:
+        result, _, _, _, _ = read_result_archive(r.archive_path)
+        assert result.stages.keys() >= {"coarse", "icp", "ndt", "fused"}
+        assert Path(r.archive_path).is_relative_to(work / "archive" / "results" / day.isoformat())
+        assert r.metrics["rotation_error_deg"] < 2.0 and r.metrics["translation_error_mm"] < 5.0
+
+    # The next night's run of the same window skips what is done (same keys), and retries only the failure.
+    again = reprocess(window=ReprocessWindow(date_from=day), workdir=str(work))
+    assert again["skipped"] == len(done) and again["done"] == 0 and corrupt.pair_id in again["failures"]
 
 
 def test_flow_killed_mid_run_reruns_only_the_rest(stack, api):

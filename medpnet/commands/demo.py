@@ -58,7 +58,7 @@ def demo(
     if generate:
         console.print(f"generating {parts} parts x {views} views for {day} into {inbox}")
         write_inbox_day(inbox, day, parts, views, seed, points)
-    n_pairs = len(rp.discover_pairs(inbox, day, day))
+    n_pairs = len(rp.discover(settings, day, day))
     console.print(f"nightly flow on {day}: {n_pairs} pairs (embedded Prefect API, Ray)")
 
     runner = ray_task_runner(settings.flows, address=ray_address)
