@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from registration import se3
+from registration.preprocess import Prepared
 from storage import clouds
 
 _VIEW = re.compile(r"^view-(\d+)\.ply$")
@@ -52,22 +53,38 @@ class PairRef(BaseModel):
         return f"{self.source_path} (view {k_source})", f"{self.target_path} (view {k_target})"
 
 
+def _writable(obj):
+    """obj with every read-only array inside (dicts, lists, tuples) replaced by a writable copy."""
+    if isinstance(obj, np.ndarray):
+        return obj if obj.flags.writeable else obj.copy()
+    if isinstance(obj, dict):
+        return {k: _writable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_writable(v) for v in obj)
+    return obj
+
+
 @dataclass
 class PairData:
-    """A loaded pair: (N, 3) float64 clouds in mm, with the prior and ground truth as 4x4 arrays."""
+    """A loaded pair: (N, 3) float64 clouds in mm, with the prior and ground truth as 4x4 arrays.
+
+    `prepared` is the pair checked and prepared once (stray returns dropped, scale, voxel levels) for the coarse
+    stage and both fine channels; it travels with the pair through Ray's object store (its Open3D caches do not).
+    """
 
     ref: PairRef
     source: np.ndarray
     target: np.ndarray
     prior_T_target_source: np.ndarray | None
     gt_T_target_source: np.ndarray | None
+    prepared: Prepared | None = None
 
     def __setstate__(self, state: dict) -> None:
         # Ray hands arrays out of its object store read-only (zero-copy); Open3D needs writable ones.
-        for k, v in state.items():
-            if isinstance(v, np.ndarray) and not v.flags.writeable:
-                state[k] = v.copy()
-        self.__dict__.update(state)
+        prepared = state.get("prepared")
+        if prepared is not None:
+            prepared.__dict__.update(_writable(prepared.__dict__))
+        self.__dict__.update(_writable(state))
 
 
 def _read_json(path: Path) -> dict:

@@ -2,6 +2,8 @@
 
 Every task takes the small `RunSpec` (config, model versions, where results go) and the pair's arrays
 (a `PairData`, which prefect_ray hands over as a Ray object ref, so it travels through Ray's object store).
+The load task also prepares the pair once (`registration.preprocess.prepare`: stray returns dropped, scale,
+voxel levels); the coarse, ICP and NDT tasks reuse that `Prepared` from the pair instead of each preparing again.
 Prefect caching is off (NO_CACHE): a pair is skipped by its catalog key (content hashes + config
 fingerprint + model versions), which also holds across nights, unlike Prefect's default run-scoped key.
 """
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import os
 import time
 from pathlib import Path
@@ -70,17 +73,30 @@ def stage_task(name: str):
 
 
 @functools.lru_cache(maxsize=4)
-def _pipeline(config_json: str):
-    from registration.pipeline import PipelineConfig, load_models
+def _config(config_json: str):
+    from registration.pipeline import PipelineConfig
 
-    config = PipelineConfig.model_validate_json(config_json)
-    return config, load_models(config)
+    return PipelineConfig.model_validate_json(config_json)
+
+
+@functools.lru_cache(maxsize=4)
+def _models(config_json: str):
+    from registration.pipeline import load_models
+
+    return load_models(_config(config_json))
+
+
+def _key(spec: RunSpec) -> str:
+    return json.dumps(spec.pipeline_config, sort_keys=True)
+
+
+def config_for(spec: RunSpec):
+    """The run's PipelineConfig, parsed once per worker process (the tasks that need no model use this)."""
+    return _config(_key(spec))
 
 
 def pipeline_for(spec: RunSpec):
     """(PipelineConfig, Models) of this run, loaded once per worker process."""
-    import json
-
     # Ray workers start with OMP_NUM_THREADS=1; give torch/Open3D the CPUs Ray reserved for the task.
     threads = max(1, int(float(os.environ.get("OMP_NUM_THREADS", "1"))))
     try:
@@ -89,21 +105,39 @@ def pipeline_for(spec: RunSpec):
         torch.set_num_threads(threads)
     except ImportError:  # pragma: no cover - torch is a dependency
         pass
-    return _pipeline(json.dumps(spec.pipeline_config, sort_keys=True))
+    return config_for(spec), _models(_key(spec))
+
+
+def prepared(pair: PairData):
+    """The pair's Prepared: the one the load task made, or (a pair made elsewhere, e.g. generated) made now."""
+    if pair.prepared is None:
+        from registration.preprocess import prepare
+
+        pair.prepared = prepare(pair.source, pair.target, None)
+    return pair.prepared
 
 
 @stage_task("load-pair")
 def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData:
-    """Read both scans of the pair (InputError names a bad file) and check them as the pipeline does."""
+    """Read both scans of the pair (InputError names a bad file), check them as the pipeline does, prepare once."""
+    from registration.preprocess import as_points, prepare
+
     try:
         pair = load_pair(ref)
     except InputError as e:
         # storage's InputError does not survive pickling (two-argument __init__): send its message instead.
         raise BadScan(str(e)) from None
-    min_points = int(spec.pipeline_config.get("min_points", 3))
-    for path, points in ((ref.source_path, pair.source), (ref.target_path, pair.target)):
-        if len(points) < min_points:
-            raise BadScan(f"{path}: only {len(points)} points, at least {min_points} are needed to register")
+    min_points = int(config_for(spec).min_points)
+    # Bad input fails the same way on every try: a BadScan, which is not retried.
+    try:
+        for name, points in zip(ref.names(), (pair.source, pair.target), strict=True):
+            as_points(points, name, min_points)
+    except ValueError as e:  # names the file (and view)
+        raise BadScan(str(e)) from None
+    try:
+        pair.prepared = prepare(pair.source, pair.target, None)
+    except ValueError as e:  # names "source" or "target"
+        raise BadScan(f"{ref.pair_id}: {e}") from None
     return pair
 
 
@@ -114,26 +148,25 @@ def coarse_task(pair: PairData, spec: RunSpec, pair_name: str = "") -> StageResu
 
     config, models = pipeline_for(spec)
     return coarse_align(
-        pair.source, pair.target, config.coarse, model=models.coarse, prior_T_target_source=pair.prior_T_target_source
-    )
+        pair.source, pair.target, config.coarse, model=models.coarse, prior_T_target_source=pair.prior_T_target_source,
+        prepared=prepared(pair),
+    )  # fmt: skip
 
 
 @stage_task("icp")
 def icp_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_name: str = "") -> StageResult:
     """Multi-scale ICP seeded with the coarse transform (None: the pair's prior, for training triples)."""
-    from registration.icp import multiscale_icp
+    from registration.icp import align_prepared
 
-    config, _ = pipeline_for(spec)
-    return multiscale_icp(pair.source, pair.target, _seed(pair, coarse), config.icp)
+    return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config_for(spec).icp)
 
 
 @stage_task("ndt")
 def ndt_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_name: str = "") -> StageResult:
     """Multi-scale NDT seeded with the coarse transform (None: the pair's prior, for training triples)."""
-    from registration.ndt import multiscale_ndt
+    from registration.ndt import align_prepared
 
-    config, _ = pipeline_for(spec)
-    return multiscale_ndt(pair.source, pair.target, _seed(pair, coarse), config.ndt)
+    return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config_for(spec).ndt)
 
 
 def _seed(pair: PairData, coarse: StageResult | None) -> np.ndarray:
@@ -215,7 +248,7 @@ def archive_task(
         model_versions=dict(spec.model_versions),
         config_fingerprint=spec.config_fingerprint,
     )
-    config, _ = pipeline_for(spec)
+    config = config_for(spec)
     if not fused.converged or fused.fitness < config.min_fitness:
         # As registration.pipeline.register decides: archived for inspection, but the pair failed.
         result.error = (

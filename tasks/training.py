@@ -37,7 +37,10 @@ def generated_pair_task(
         source_hash="",
         target_hash="",
     )
-    return PairData(ref, pair.source, pair.target, init, pair.T_target_source)
+    from registration.preprocess import prepare
+
+    # Prepared once here, so the ICP and NDT tasks on this pair share it (through Ray's object store).
+    return PairData(ref, pair.source, pair.target, init, pair.T_target_source, prepare(pair.source, pair.target, None))
 
 
 @stage_task("triple")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from datetime import date
 
 import numpy as np
@@ -10,7 +11,7 @@ import pytest
 from storage.clouds import InputError
 from storage.datasets import write_inbox_day
 from storage.mcap_ingest import ingest, sensor_log_path
-from tasks.pairs import discover_all, discover_pairs, discover_sensor_pairs, load_pair
+from tasks.pairs import PairData, discover_all, discover_pairs, discover_sensor_pairs, load_pair
 
 DAY = date(2026, 12, 5)
 
@@ -90,3 +91,22 @@ def test_a_changed_sensor_log_is_refused(day):
     write_sensor_log(path, log)
     with pytest.raises(InputError, match="changed after it was discovered"):
         load_pair(ref)
+
+
+def test_a_pair_with_its_preparation_comes_out_of_an_object_store_writable(day):
+    from registration.icp import ICPConfig, align_prepared
+    from registration.preprocess import prepare
+
+    inbox, _, _ = day
+    pair = load_pair(discover_pairs(inbox, DAY, DAY)[0])
+    pair.prepared = prepare(pair.source, pair.target, None)
+    pair.prepared.build([4.0, 8.0])
+    # What Ray does: protocol 5 with the arrays out of band, handed back as read-only buffers (zero-copy).
+    buffers = []
+    blob = pickle.dumps(pair, protocol=5, buffer_callback=buffers.append)
+    back: PairData = pickle.loads(blob, buffers=[memoryview(b.raw()).toreadonly() for b in buffers])
+    assert buffers, "the arrays went out of band"
+    assert back.source.flags.writeable and back.prepared.source.flags.writeable
+    assert all(a.flags.writeable for level in back.prepared._levels.values() for a in level)
+    result = align_prepared(back.prepared.with_init(pair.prior_T_target_source), ICPConfig())
+    assert np.isfinite(result.T_target_source).all()
