@@ -15,7 +15,7 @@ from registration import se3
 from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
-from registration.icp import ICPConfig, align_prepared
+from registration.icp import ICPConfig, _motion, align_prepared
 from registration.preprocess import Prepared, prepare
 from registration.results import StageResult
 
@@ -162,9 +162,17 @@ def coarse_align(
     if len(finalists) > 1 and config.fine_factor > 1:
         fine = _Verifier(p, config, voxel=verify.voxel / config.fine_factor)
         t = time.perf_counter()
+        # Hypotheses that verified to the same pose (identity, centroid and the network often do) are re-scored once.
+        done: list[tuple[np.ndarray, dict]] = []
         for h in finalists:
-            T_f, f_fit, f_rmse = fine(se3.from_list(h["T_target_source"]))
-            h.update(fine_fitness=f_fit, fine_rmse_mm=f_rmse, fine_T_target_source=se3.as_list(T_f))
+            T_h = se3.from_list(h["T_target_source"])
+            twin = next((r for T_r, r in done if _motion(T_r, T_h, p.extent_mm) < 0.1 * fine.voxel), None)
+            if twin is None:
+                T_f, f_fit, f_rmse = fine(T_h)
+                twin = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f)}
+                done.append((T_h, twin))
+            h.update(twin)
+        timings["fine_rescore_runs"] = len(done)
         timings["fine_rescore"] = time.perf_counter() - t
         top_f = max(h["fine_fitness"] for h in finalists)
         best = min((h for h in finalists if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
