@@ -152,7 +152,9 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     from registration.pipeline import PipelineConfig, load_models, register
 
     n_pairs = n_pairs or (3 if quick else 8)
-    n_points = n_points or (8000 if quick else 20000)
+    # The full run uses scanner-like density: at 20k points a 500 mm part has ~5 mm spacing, and near-symmetric
+    # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
+    n_points = n_points or (8000 if quick else 200_000)
     config = PipelineConfig()
     models, load_s = _timed(lambda: load_models(config))
     dcp_v2 = _dcp_v2_model()

@@ -42,9 +42,14 @@ def coarse(quick: bool = QUICK, out: Path = OUT):
 
 
 @bench_app.command("medpnet")
-def medpnet(quick: bool = QUICK, out: Path = OUT):
+def medpnet(
+    quick: bool = QUICK,
+    out: Path = OUT,
+    pairs: int = typer.Option(None, "--pairs", help="Pairs per condition (default 8; 3 with --quick)."),
+    points: int = typer.Option(None, "--points", help="Points per view (default 200000; 8000 with --quick)."),
+):
     """Table 4 and the fusion ablation: every stage and the whole pipeline vs Open3D's global pipeline."""
-    _run("medpnet", quick, out)
+    _run("medpnet", quick, out, n_pairs=pairs, n_points=points)
 
 
 @bench_app.command("flow")
