@@ -65,9 +65,12 @@ class FlowsConfig(Config):
     max_pairs_in_flight: int = Field(
         8, ge=1, description="pairs submitted to Ray at once (bounds the scans held in Ray's object store)"
     )
-    load: RayResources = Field(default_factory=lambda: RayResources(num_cpus=0.5))
+    # One CPU per task kind: every stage is CPU-bound (the load task prepares the pair, the archive task
+    # compresses), and a fractional CPU lets Ray run more tasks than cores, so it starts extra workers (each
+    # importing torch, Open3D and Prefect) and kills them again when they idle.
+    load: RayResources = Field(default_factory=RayResources)
     coarse: RayResources = Field(default_factory=RayResources)
     icp: RayResources = Field(default_factory=RayResources)
     ndt: RayResources = Field(default_factory=RayResources)
-    fuse: RayResources = Field(default_factory=lambda: RayResources(num_cpus=0.5))
-    archive: RayResources = Field(default_factory=lambda: RayResources(num_cpus=0.5))
+    fuse: RayResources = Field(default_factory=RayResources)
+    archive: RayResources = Field(default_factory=RayResources)
