@@ -207,7 +207,15 @@ def _submit_pair(ref: PairRef, spec: RunSpec, config: FlowsConfig, overwrite: bo
 
 
 def _outcome(chain: list) -> tuple[str, object]:
-    """('done', metrics) | ('failed', 'stage: error') | ('lost', 'stage: error') for a finished chain."""
+    """('done', metrics) | ('failed', 'stage: error') | ('lost', 'stage: error') for a finished chain.
+
+    The archive task takes every stage's output, so when it completed they all did: the driver then fetches its
+    small metrics only, never the upstream results (the scans, the Prepared) out of Ray's object store.
+    """
+    final = chain[-1][1]
+    final.wait()
+    if final.state.is_completed():
+        return _done(final.result())
     for stage, fut in chain:
         fut.wait()
         state = fut.state
@@ -218,7 +226,10 @@ def _outcome(chain: list) -> tuple[str, object]:
         err = fut.result(raise_on_failure=False)
         text = f"{type(err).__name__}: {err}" if isinstance(err, BaseException) else (state.message or state.name)
         return "failed", f"{stage}: {text}"
-    stats = chain[-1][1].result()
+    return _done(final.result())
+
+
+def _done(stats: dict) -> tuple[str, object]:
     if stats.get("error"):
         return "failed", f"fuse: {stats['error']}"
     return "done", stats
