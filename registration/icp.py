@@ -50,6 +50,15 @@ class ICPConfig(Config):
     final_target_points: int = Field(40_000, ge=0, description="raw target points at the final level (0 = all)")
     correspondence_factor: float = Field(3.0, gt=0, description="max correspondence distance / voxel")
     coarse_correspondence_factor: float = Field(6.0, gt=0, description="the same at the coarsest level")
+    # A tight final gate: with 3 subset spacings, source points past the other view's edge pair with boundary
+    # points whose tilted normals pull the part in-plane (measured 1-4 mm of drift from the truth on covers and
+    # brackets). 1 spacing, floored at 3 x the noise, cut the noisy-pair error 5-20% and the final level's time.
+    final_correspondence_factor: float | None = Field(
+        1.0, gt=0, description="the same at the raw final level (None = correspondence_factor)"
+    )
+    final_noise_sigmas: float = Field(
+        3.0, ge=0, description="the final level's max distance is at least this x the previous level's residual RMSE"
+    )
     kernel: Literal["tukey", "huber", "none"] = "tukey"
     kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
     normals_max_nn: int = Field(12, ge=5)
@@ -155,7 +164,14 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
             src, tgt, voxel = _level_clouds(p, voxel, final and config.final_level, config, prev_rmse, gicp)
             tol = (config.final_tolerance if final else config.tolerance) * voxel
             factor = config.coarse_correspondence_factor if level == 0 else config.correspondence_factor
+            raw_final = final and config.final_level
+            if raw_final and config.final_correspondence_factor is not None:
+                factor = config.final_correspondence_factor
             max_dist = factor * voxel
+            if raw_final and prev_rmse is not None:
+                # Never wider than the pyramid's gate: a non-overlapping pair's large residual must not widen it.
+                floor = min(config.final_noise_sigmas * prev_rmse, config.correspondence_factor * voxel)
+                max_dist = max(max_dist, floor)
             # The kernel follows the residual once it is known: wide while far, tight near the noise floor.
             scale = max_dist if prev_rmse is None else float(np.clip(config.kernel_sigmas * prev_rmse, voxel, max_dist))
             kernel = _kernel(config.kernel, scale)
