@@ -148,7 +148,7 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
     return rows
 
 
-def run(quick: bool, out: Path, progress=None) -> dict:
+def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> dict:
     """Write the table 1 rows, the attention costs and the headline ratios to `out`; return them."""
     _limit_malloc_caching()
     # One thread: on these shared cores two OpenMP threads spin-wait and were measured 30x slower.
@@ -156,11 +156,12 @@ def run(quick: bool, out: Path, progress=None) -> dict:
     torch.set_num_threads(1)
     t_start = time.time()
     weights = shipped_weights_path().parent
-    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v1.pt")}
+    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v2.pt")}
     models["efficient_dcp_2pass"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2"]
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
-    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 20, 6000)
+    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 80, 6000)
+    n_so3 = so3_pairs or n_so3
 
     rows = table_rows(
         "table1",

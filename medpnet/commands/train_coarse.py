@@ -12,12 +12,12 @@ import typer
 def train_coarse(
     out: Path = typer.Option(Path("registration/weights"), "--out", help="Folder for <name>.pt and <name>.json."),
     minutes: float = typer.Option(60.0, help="Wall-clock budget; the lr schedule ends with it."),
-    steps: int = typer.Option(4000, help="Optimiser steps at most."),
+    steps: int = typer.Option(6000, help="Optimiser steps at most."),
     attention: str = typer.Option("efficient", help="efficient (Efficient DCP) or dot (DCP-v2)."),
-    name: str = typer.Option(None, help="Weights file stem (default edcp-v1, or dcpv2-v1 for dot)."),
+    name: str = typer.Option(None, help="Weights file stem (default edcp-v2, or dcpv2-v2 for dot)."),
     n_points: int = typer.Option(384, help="Points per cloud in training."),
     batch_size: int = typer.Option(4, help="Pairs per step."),
-    train_pairs: int = typer.Option(400, help="Generated base pairs (train split), re-posed every step."),
+    train_pairs: int = typer.Option(1000, help="Generated base pairs (train split), re-posed every step."),
     seed: int = typer.Option(0, help="Seed for data, init and sampling."),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
@@ -32,7 +32,7 @@ def train_coarse(
         raise typer.BadParameter(f"--attention must be efficient or dot, got {attention!r}")
     cfg = TrainConfig(
         net=TrainConfig().net.model_copy(update={"attention": attention}),
-        name=name or ("edcp-v1" if attention == "efficient" else "dcpv2-v1"),
+        name=name or ("edcp-v2" if attention == "efficient" else "dcpv2-v2"),
         minutes=minutes,
         steps=steps,
         n_points=n_points,
