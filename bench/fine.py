@@ -189,6 +189,7 @@ def run(
     progress: Callable[[int], None] | None = None,
     sections: tuple[str, ...] = ("tables", "scale"),
     scale_ns: list[int] | None = None,
+    scale_methods: tuple[str, ...] | None = None,
     **_,
 ) -> dict:
     """Run the benchmark (tables 2-3, then the scale curve), write the JSON to `out`, return it."""
@@ -201,7 +202,7 @@ def run(
     conditions = TABLE2 + (TABLE3 if not quick else [TABLE3[2], TABLE3[5]])
     default_ns = [10_000, 30_000, 100_000, 200_000] if quick else [10_000, 100_000, 200_000, 1_000_000, 5_000_000]
     scale_ns = scale_ns or default_ns
-    scale_methods = ("multiscale_icp", "multiscale_ndt", "channels_parallel", "open3d_icp", "small_gicp")
+    scale_methods = scale_methods or (*OURS, "open3d_icp", "small_gicp")
     notes = []
     methods = list(OURS) + [m for m in PEER_NAMES if not m.startswith("pcl_") or pcl[m]]
     for m in PEER_NAMES:
