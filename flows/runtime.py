@@ -9,11 +9,19 @@ Scale-out: `PREFECT_API_URL` (or `flows.prefect_api_url`) names a real server, `
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
+import pickle
 import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
+
+from prefect.context import SettingsContext
+from prefect_ray import RayTaskRunner as _PrefectRayTaskRunner
+from pydantic import PrivateAttr
 
 from flows.config import FlowsConfig
 
@@ -103,8 +111,6 @@ def ray_address(config: FlowsConfig | None = None, address: str | None = None) -
 
 def ray_task_runner(config: FlowsConfig | None = None, address: str | None = None, num_cpus: int | None = None):
     """A prefect_ray RayTaskRunner for a local Ray (sized by num_cpus) or an existing cluster."""
-    from prefect_ray import RayTaskRunner
-
     config = config or FlowsConfig()
     address = ray_address(config, address)
     env_vars = {"PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
@@ -124,30 +130,83 @@ def ray_task_runner(config: FlowsConfig | None = None, address: str | None = Non
     return RayTaskRunner(address=address, init_kwargs=init_kwargs)
 
 
-def _lazy_runner_class():
-    from prefect_ray import RayTaskRunner
+class _SerializedOnce(SettingsContext):
+    """The run's Prefect settings, serialized once: they do not change while the flow submits its tasks."""
 
-    class SettingsRayTaskRunner(RayTaskRunner):
-        """A RayTaskRunner that reads the Ray address and worker env from the settings when the flow starts.
+    _serialized: dict = PrivateAttr(default_factory=dict)
 
-        Module-level flows use it, so a served deployment (whose runner re-imports the flow) still gets
-        the configured cluster and the current PREFECT_API_URL rather than those seen at import.
-        """
+    def serialize(self, include_secrets: bool = True) -> dict[str, Any]:
+        if include_secrets not in self._serialized:
+            self._serialized[include_secrets] = super().serialize(include_secrets=include_secrets)
+        return self._serialized[include_secrets]
 
-        def __enter__(self):
-            if not self.address and not self.init_kwargs.get("runtime_env"):
-                from medpnet.settings import load_settings
 
-                fresh = ray_task_runner(load_settings(os.environ.get("MEDPNET_CONFIG") or None).flows)
-                self.address, self.init_kwargs = fresh.address, fresh.init_kwargs
-            return super().__enter__()
+# Per worker process: each distinct serialized settings, hydrated once.
+_HYDRATED: dict[bytes, SettingsContext] = {}
 
-    return SettingsRayTaskRunner
+
+class RayTaskRunner(_PrefectRayTaskRunner):
+    """prefect_ray's RayTaskRunner, with Prefect's settings sent once per run and hydrated once per worker.
+
+    Every submission carries the flow's serialized context, and Prefect serializes its whole settings tree
+    into it (driver) and validates it back into a Settings model (worker): measured 0.08 s + 0.08 s of CPU
+    per task run, most of a bare task's cost and about 1 s per pair of six tasks. The settings are the same
+    for every task of a run, so the driver serializes them once and each worker hydrates each distinct
+    copy once; everything else (task run, states, events, results) goes through prefect_ray unchanged.
+    """
+
+    def submit(self, task, parameters, wait_for=None, dependencies=None):
+        current = SettingsContext.get()
+        if current is not None and not isinstance(current, _SerializedOnce):
+            if getattr(self, "_settings_for", None) is not current:
+                self._settings_for = current
+                self._settings_once = _SerializedOnce.model_construct(
+                    profile=current.profile, settings=current.settings
+                )
+            token = SettingsContext.__var__.set(self._settings_once)
+            try:
+                return super().submit(task, parameters, wait_for=wait_for, dependencies=dependencies)
+            finally:
+                SettingsContext.__var__.reset(token)
+        return super().submit(task, parameters, wait_for=wait_for, dependencies=dependencies)
+
+    @staticmethod
+    def _run_prefect_task(*upstream_ray_obj_refs, task, task_run_id, context, parameters, wait_for=None,
+                          dependencies=None):  # fmt: skip
+        run = functools.partial(
+            _PrefectRayTaskRunner._run_prefect_task, *upstream_ray_obj_refs, task=task, task_run_id=task_run_id,
+            parameters=parameters, wait_for=wait_for, dependencies=dependencies,
+        )  # fmt: skip
+        serialized = context.get("settings_context")
+        if not serialized:
+            return run(context=context)
+        key = hashlib.sha256(pickle.dumps(serialized)).digest()
+        if key not in _HYDRATED:
+            _HYDRATED[key] = SettingsContext(**serialized)
+        token = SettingsContext.__var__.set(_HYDRATED[key])
+        try:
+            # An empty settings context: prefect's hydration keeps the one set here instead of building another.
+            return run(context={**context, "settings_context": {}})
+        finally:
+            SettingsContext.__var__.reset(token)
+
+
+class SettingsRayTaskRunner(RayTaskRunner):
+    """A RayTaskRunner that reads the Ray address and worker env from the settings when the flow starts.
+
+    Module-level flows use it, so a served deployment (whose runner re-imports the flow) still gets
+    the configured cluster and the current PREFECT_API_URL rather than those seen at import.
+    """
+
+    def __enter__(self):
+        if not self.address and not self.init_kwargs.get("runtime_env"):
+            from medpnet.settings import load_settings
+
+            fresh = ray_task_runner(load_settings(os.environ.get("MEDPNET_CONFIG") or None).flows)
+            self.address, self.init_kwargs = fresh.address, fresh.init_kwargs
+        return super().__enter__()
 
 
 def settings_task_runner():
     """The default task runner of the project's flows (see SettingsRayTaskRunner)."""
-    return _RUNNER_CLASS()
-
-
-_RUNNER_CLASS = _lazy_runner_class()
+    return SettingsRayTaskRunner()

@@ -262,7 +262,7 @@ def test_served_backfill_form_run_through_the_api_lands_in_catalog_and_archive(s
 
     window = ReprocessWindow(date_from=DAY, date_to=DAY).model_dump(mode="json")
     run = run_deployment("reprocess/backfill", parameters={"window": window}, timeout=600)
-    assert run.state.is_completed(), run.state
+    assert run.state.is_completed(), (run.state, (stack.root / "serve.log").read_text()[-6000:])
 
     rows = {r.pair_id: r for r in _rows(stack, DAY)}
     assert len(rows) == 3 and all(r.status in ("done", "failed") for r in rows.values())
