@@ -1,10 +1,12 @@
 """`medpnet bench flow`: the nightly flow (Prefect + Ray) vs the same pairs in a plain loop, 1 vs 2 Ray workers.
 
 Both sides do the same work per pair: read both scans, coarse -> ICP || NDT -> fuse, write the MCAP result
-archive. The plain loop is one process with the models loaded once and the channels in two threads
-(registration.pipeline.register). The flow runs after a warm-up run in the same Ray job, so the timed run
-measures orchestration (task submission, Prefect state tracking, object store transfers), not Ray's
-worker start-up; start-up is reported separately. Overhead = flow wall / plain wall - 1.
+archive (no preview PNG on either side: a picture is work, not orchestration). The plain loop is one process
+with the models loaded once and the channels in two threads (registration.pipeline.register). The flow runs
+after a warm-up run in the same Ray job (one pair per Ray CPU, so every worker has imported its libraries and
+loaded the models), so the timed run measures orchestration (task submission, Prefect state tracking, object
+store transfers), not Ray's worker start-up; start-up is reported separately. Overhead = flow wall / plain
+wall - 1; the per-pair cost outside the stages comes from the 1-CPU run, where the tasks run one at a time.
 """
 
 from __future__ import annotations
@@ -17,9 +19,65 @@ import time
 from datetime import date
 from pathlib import Path
 
+from prefect import flow, task
+from prefect.cache_policies import NO_CACHE
+
 from bench.common import write_results
 
 DAY = date(2026, 11, 30)
+
+
+@task(cache_policy=NO_CACHE, persist_result=False)
+def _bare(previous: int | None = None, hold_s: float = 0.0) -> int:
+    """Only the task machinery (Ray dispatch, Prefect's task engine and state events); returns the worker's pid.
+
+    It imports what the stage tasks import, so a task that lands on a fresh worker pays the same start-up.
+    """
+    import tasks.stages  # noqa: F401  (torch, Open3D, registration)
+
+    time.sleep(hold_s)
+    return os.getpid()
+
+
+@flow(name="bench-task-overhead")
+def _bare_flow(n: int, num_cpus: float, hold_s: float) -> dict:
+    """A chain of n bare tasks (latency per task), then n bare tasks at once holding hold_s each (worker count)."""
+    from prefect_ray.context import remote_options
+
+    with remote_options(num_cpus=1.0, max_retries=0):
+        t0 = time.perf_counter()
+        _bare.submit().result()  # starts a worker (imports included)
+        first_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fut = None
+        for _ in range(n):
+            fut = _bare.submit(fut)  # each waits for the previous one: nothing overlaps
+        fut.result()
+        chain_s = (time.perf_counter() - t0) / n
+    with remote_options(num_cpus=num_cpus, max_retries=0):
+        t0 = time.perf_counter()
+        pids = {f.result() for f in [_bare.submit(None, hold_s) for _ in range(n)]}
+        parallel_s = time.perf_counter() - t0
+    return {"first_task_s": first_s, "chain_s_per_task": chain_s, "parallel_wall_s": parallel_s, "workers": len(pids)}
+
+
+def _task_overhead(cpus: int, n: int = 16, hold_s: float = 0.5) -> dict:
+    """Per-task cost of Prefect + Ray on bare tasks, and how many Ray workers whole vs half-CPU tasks start."""
+    import ray
+
+    from flows.runtime import ray_task_runner
+
+    runner = ray_task_runner(num_cpus=cpus)
+    out = {"tasks": n, "hold_s": hold_s}
+    for num_cpus in (1.0, 0.5):
+        ray.init(**dict(runner.init_kwargs, num_cpus=cpus, log_to_driver=False))  # fresh workers for each
+        try:
+            got = _bare_flow.with_options(task_runner=runner)(n, num_cpus, hold_s)
+        finally:
+            ray.shutdown()
+        ideal = n * hold_s / min(n, int(cpus / num_cpus))
+        out[f"num_cpus_{num_cpus}"] = {**got, "parallel_ideal_s": ideal}
+    return out
 
 
 def _plain_loop(inbox: Path, workdir: Path) -> dict:
@@ -58,7 +116,7 @@ def _flow(workdir: Path, cpus: int) -> dict:
     try:
         flow = reprocess.with_options(task_runner=runner)
         t0 = time.perf_counter()
-        warm = flow(window=ReprocessWindow(date_from=DAY, force=True, part_serials=[_first_serial(workdir)]),
+        warm = flow(window=ReprocessWindow(date_from=DAY, force=True, part_serials=_serials(workdir)[:cpus]),
                     workdir=str(workdir))  # fmt: skip
         warm_s = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -66,6 +124,7 @@ def _flow(workdir: Path, cpus: int) -> dict:
         wall = time.perf_counter() - t0
     finally:
         ray.shutdown()
+    stages = summary["pair_seconds"]
     return {
         "wall_s": wall,
         "ray_start_s": start_s,
@@ -73,12 +132,14 @@ def _flow(workdir: Path, cpus: int) -> dict:
         "warmup_pairs": warm["done"],
         "pairs": summary["done"],
         "failed": summary["failed"],
-        "stage_seconds_per_pair": summary["pair_seconds"],
+        "stage_seconds_per_pair": stages,
+        # CPU-seconds of work outside the registration stages per pair (load + prepare, archive, orchestration)
+        "outside_stages_s_per_pair": (wall * cpus - sum(stages)) / max(1, len(stages)),
     }
 
 
-def _first_serial(workdir: Path) -> str:
-    return sorted(p.name for p in (workdir / "inbox" / DAY.isoformat()).iterdir())[0]
+def _serials(workdir: Path) -> list[str]:
+    return sorted(p.name for p in (workdir / "inbox" / DAY.isoformat()).iterdir())
 
 
 def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None = None) -> dict:
@@ -90,6 +151,8 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
     points = points or (30000 if quick else 60000)
     workdir = Path(tempfile.mkdtemp(prefix="medpnet-bench-flow-"))
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    previews = os.environ.get("MEDPNET_FLOWS__PREVIEWS")
+    os.environ["MEDPNET_FLOWS__PREVIEWS"] = "false"  # the plain loop renders none either
     try:
         inbox = workdir / "inbox"
         write_inbox_day(inbox, DAY, n_pairs, 2, 7, points)
@@ -98,10 +161,15 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
         t0 = time.perf_counter()
         with prefect_api(database=workdir / "prefect.db"):
             server_s = time.perf_counter() - t0
+            bare = _task_overhead(2)
             flows = {str(c): _flow(workdir, c) for c in (2, 1)}
         load1 = os.getloadavg()
     finally:
         shutil.rmtree(workdir, ignore_errors=True)
+        if previews is None:
+            os.environ.pop("MEDPNET_FLOWS__PREVIEWS", None)
+        else:
+            os.environ["MEDPNET_FLOWS__PREVIEWS"] = previews
     per_pair = sorted(plain["per_pair_s"])[len(plain["per_pair_s"]) // 2]
     result = {
         "benchmark": "flow",
@@ -110,10 +178,15 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
         "points_per_view": points,
         "plain_loop": plain,
         "flow": flows,
+        "bare_tasks": bare,
         "prefect_server_start_s": server_s,
         "ratios": {
             "overhead_2_workers": flows["2"]["wall_s"] / plain["wall_s"] - 1.0,
+            "overhead_1_worker": flows["1"]["wall_s"] / plain["wall_s"] - 1.0,
             "speedup_2_vs_1_workers": flows["1"]["wall_s"] / flows["2"]["wall_s"],
+            "plain_s_per_pair": plain["wall_s"] / max(1, plain["pairs"]),
+            "flow_2_workers_s_per_pair": flows["2"]["wall_s"] / max(1, flows["2"]["pairs"]),
+            "flow_1_worker_s_per_pair": flows["1"]["wall_s"] / max(1, flows["1"]["pairs"]),
             "median_plain_pair_s": per_pair,
         },
         "targets": {"overhead_max": 0.10, "for_pairs_of_at_least_s": 1.0},
