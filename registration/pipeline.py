@@ -21,7 +21,7 @@ from registration.config import Config
 from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
-from registration.preprocess import as_points, prepare
+from registration.preprocess import Prepared, as_points, prepare
 from registration.results import RegistrationResult, StageResult
 
 
@@ -112,6 +112,27 @@ def _prefer_prior(coarse: StageResult, slack: float) -> None:
     coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, within {slack} of the best)"
 
 
+def coarse_stage(
+    source: np.ndarray,
+    target: np.ndarray,
+    config: PipelineConfig,
+    models: Models,
+    prior_T_target_source: np.ndarray | None = None,
+    prepared: Prepared | None = None,
+) -> StageResult:
+    """The pipeline's coarse stage: `coarse_align`, then the robot-pose prior kept when it verifies nearly as well.
+
+    One function for `register` and the flow's coarse task, so both pick the same hypothesis for the same pair.
+    """
+    coarse = coarse_align(
+        source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source,
+        prepared=prepared,
+    )  # fmt: skip
+    if prior_T_target_source is not None:
+        _prefer_prior(coarse, config.prior_fitness_slack)
+    return coarse
+
+
 def _is_mesh(target) -> bool:
     return hasattr(target, "vertices") and hasattr(target, "triangles")
 
@@ -138,12 +159,7 @@ def register(
     # One preparation (stray removal, scale, voxel levels with normals) serves the coarse verification and
     # both fine channels.
     prepared = prepare(source, target, None)
-    coarse = coarse_align(
-        source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source,
-        prepared=prepared,
-    )  # fmt: skip
-    if prior_T_target_source is not None:
-        _prefer_prior(coarse, config.prior_fitness_slack)
+    coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared)
     icp, ndt = run_channels(
         source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
         parallel=config.parallel, prepared=prepared,

@@ -144,13 +144,10 @@ def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData
 @stage_task("coarse")
 def coarse_task(pair: PairData, spec: RunSpec, pair_name: str = "") -> StageResult:
     """Efficient DCP, FPFH+RANSAC and the robot-pose prior; keeps the hypothesis that verifies best."""
-    from registration.coarse import coarse_align
+    from registration.pipeline import coarse_stage
 
     config, models = pipeline_for(spec)
-    return coarse_align(
-        pair.source, pair.target, config.coarse, model=models.coarse, prior_T_target_source=pair.prior_T_target_source,
-        prepared=prepared(pair),
-    )  # fmt: skip
+    return coarse_stage(pair.source, pair.target, config, models, pair.prior_T_target_source, prepared(pair))
 
 
 @stage_task("icp")
