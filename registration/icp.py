@@ -50,9 +50,9 @@ class ICPConfig(Config):
     final_target_points: int = Field(40_000, ge=0, description="raw target points at the final level (0 = all)")
     correspondence_factor: float = Field(3.0, gt=0, description="max correspondence distance / voxel")
     coarse_correspondence_factor: float = Field(6.0, gt=0, description="the same at the coarsest level")
-    # A tight final gate: with 3 subset spacings, source points past the other view's edge pair with boundary
-    # points whose tilted normals pull the part in-plane (measured 1-4 mm of drift from the truth on covers and
-    # brackets). 1 spacing, floored at 3 x the noise, cut the noisy-pair error 5-20% and the final level's time.
+    # A tighter final gate: with 3 subset spacings, source points past the other view's edge pair with boundary
+    # points whose tilted normals pull the part in-plane. 1 spacing, floored at 3 x the previous level's residual
+    # RMSE, cut the noisy-pair GT error 5-20 % and the final level's time on 12 pairs at 200k points.
     final_correspondence_factor: float | None = Field(
         1.0, gt=0, description="the same at the raw final level (None = correspondence_factor)"
     )
@@ -117,12 +117,6 @@ def _make_level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig
             cov = np.eye(3)[None] - (1.0 - _GICP_EPS) * n[:, :, None] * n[:, None, :]
             cloud.covariances = o3d.utility.Matrix3dVector(cov)
     return source, target
-
-
-def _motion(T_a: np.ndarray, T_b: np.ndarray, extent: float) -> float:
-    """Largest point motion (mm) between two poses over a part of the given extent, first order."""
-    d = se3.invert(T_a) @ T_b
-    return float(np.linalg.norm(d[:3, 3]) + np.linalg.norm(se3.log_so3(d[:3, :3])) * extent / 2.0)
 
 
 def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig | None = None) -> StageResult:
@@ -194,7 +188,7 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                 n_iter += config.chunk
                 if not np.all(np.isfinite(result.transformation)):
                     raise FloatingPointError(f"non-finite transform at level {level}")
-                moved = _motion(T, result.transformation, p.extent_mm)
+                moved = se3.max_motion_mm(T, result.transformation, p.extent_mm)
                 T = np.asarray(result.transformation).copy()
                 if result.fitness == 0.0:
                     break

@@ -110,6 +110,12 @@ def interpolate(T_a: np.ndarray, T_b: np.ndarray, alpha: float) -> np.ndarray:
     return make_T(project_to_so3(R), t)
 
 
+def max_motion_mm(T_a: np.ndarray, T_b: np.ndarray, extent_mm: float) -> float:
+    """Largest point motion (mm) between two poses of a part of the given extent, to first order."""
+    d = invert(T_a) @ T_b
+    return float(np.linalg.norm(d[:3, 3]) + np.linalg.norm(log_so3(d[:3, :3])) * extent_mm / 2.0)
+
+
 def project_to_so3(M: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (Frobenius) with det +1."""
     U, _, Vt = np.linalg.svd(M)

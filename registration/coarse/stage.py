@@ -15,7 +15,7 @@ from registration import se3
 from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
-from registration.icp import ICPConfig, _motion, align_prepared
+from registration.icp import ICPConfig, align_prepared
 from registration.preprocess import Prepared, prepare
 from registration.results import StageResult
 
@@ -166,7 +166,7 @@ def coarse_align(
         done: list[tuple[np.ndarray, dict]] = []
         for h in finalists:
             T_h = se3.from_list(h["T_target_source"])
-            twin = next((r for T_r, r in done if _motion(T_r, T_h, p.extent_mm) < 0.1 * fine.voxel), None)
+            twin = next((r for T_r, r in done if se3.max_motion_mm(T_r, T_h, p.extent_mm) < 0.1 * fine.voxel), None)
             if twin is None:
                 T_f, f_fit, f_rmse = fine(T_h)
                 twin = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f)}
