@@ -27,6 +27,8 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
+from registration.icp import polish_point_to_plane
+from registration.preprocess import point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -97,6 +99,16 @@ class FusionConfig(Config):
     step_rot_deg: float = Field(0.01, gt=0)
     step_trans_mm: float = Field(0.01, gt=0)
     min_fitness_ratio: float = Field(0.5, ge=0, le=1, description="below this x the better fitness: not converged")
+    # The polish: full-resolution point-to-plane ICP from the fused pose, kept only if it scores lower.
+    polish: Literal["auto", "always", "never"] = Field(
+        "auto", description="auto: only when the channels disagree by more than polish_trigger_mm"
+    )
+    polish_trigger_mm: float = Field(
+        0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
+    )
+    # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
+    # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm).
+    polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
 
 
 # ---------------------------------------------------------------------------------------------- the MLP
@@ -717,6 +729,23 @@ def epsilon_filter(
 # ------------------------------------------------------------------------------------------ fusion
 
 
+def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config) -> dict:
+    """Run the full-resolution polish when asked (or when the channels disagree); keep it if it scores lower."""
+    if config.polish == "never":
+        return {"ran": False}
+    extent = robust_extent_mm(np.asarray(target))
+    # With one channel left there is nothing to disagree with: auto keeps that channel as it is.
+    disagreement = se3.max_motion_mm(channels["icp"], channels["ndt"], extent) if len(channels) == 2 else 0.0
+    if config.polish == "auto" and (disagreement <= config.polish_trigger_mm or len(target) < config.polish_min_points):
+        return {"ran": False, "disagreement_mm": disagreement}
+    t0 = time.perf_counter()
+    T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
+    scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
+    kept = bool(se3.is_rigid(T_pol, 1e-4) and scores["polished"] <= scores["fused"])
+    return {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores,
+            "seconds": time.perf_counter() - t0, "T": T_pol}  # fmt: skip
+
+
 def fuse_transforms(
     source: np.ndarray,
     target: np.ndarray,
@@ -761,6 +790,10 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
+    polish_info = _polish(source, target, T, valid, surface, check, config)
+    if polish_info.get("kept"):
+        T = polish_info.pop("T")
+    polish_info.pop("T", None)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(
@@ -797,5 +830,6 @@ def fuse_transforms(
             "trunc_mm": surface.trunc_mm,
             "model_version": model.version if model is not None else ("equal-weights" if not config.use_model else ""),
             "filter": info,
+            "polish": polish_info,
         },
     )

@@ -23,6 +23,8 @@ from registration.fusion import (
     sample_points,
     train_fusion,
 )
+from registration.icp import polish_point_to_plane
+from registration.preprocess import point_spacing_mm
 from registration.results import StageResult
 
 
@@ -181,6 +183,35 @@ def test_one_broken_channel_falls_back_and_both_broken_is_not_converged(views):
     np.testing.assert_allclose(fused.T_target_source, good.T_target_source, atol=1e-9)
     none = fuse_transforms(source, target, broken, broken, FusionConfig(use_model=False))
     assert not none.converged and se3.is_rigid(none.T_target_source)
+
+
+def test_polish_pulls_a_slid_pose_back_to_the_truth(views):
+    source, target, T_gt = views
+    # 0.6 mm along the box's long axis and 0.05 deg: the in-plane slide the pyramid's subsets can leave on flat parts.
+    T0 = se3.make_T(se3.rot_z(0.05), [0.6, 0.0, 0.0]) @ T_gt
+    spacing = point_spacing_mm(target)
+    T = polish_point_to_plane(source, target, T0, spacing)
+    assert metrics.gt_point_rmse_mm(source, T0, T_gt) > 0.5
+    assert metrics.gt_point_rmse_mm(source, T, T_gt) < 0.02
+    assert se3.is_rigid(T)
+
+
+def test_auto_polish_runs_only_when_the_channels_disagree_and_never_scores_worse(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(5)
+    config = FusionConfig(use_model=False, polish_min_points=1000)  # these views are dense at 32k points
+    close = _perturb(T_gt, rng, 0.0002, 0.002)
+    agree = fuse_transforms(source, target, _stage("icp", close), _stage("ndt", close), config)
+    assert agree.extra["polish"]["ran"] is False
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.2, 0.4)), _stage("ndt", _perturb(T_gt, rng, 0.2, 0.4))
+    fused = fuse_transforms(source, target, icp, ndt, config)
+    pol = fused.extra["polish"]
+    assert pol["ran"] and pol["disagreement_mm"] > config.polish_trigger_mm
+    assert pol["scores_mm"]["polished" if pol["kept"] else "fused"] <= pol["scores_mm"]["fused"]
+    never = fuse_transforms(source, target, icp, ndt, config.model_copy(update={"polish": "never"}))
+    err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("p", fused), ("n", never))}
+    assert err["p"] <= err["n"] + 1e-9  # dense clean views: the polish only moves towards the truth here
+    assert "T" not in pol  # the extra stays JSON
 
 
 def test_make_triple_features_match_fusion(views):
