@@ -729,21 +729,22 @@ def epsilon_filter(
 # ------------------------------------------------------------------------------------------ fusion
 
 
-def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config) -> dict:
-    """Run the full-resolution polish when asked (or when the channels disagree); keep it if it scores lower."""
+def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config):
+    """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower."""
     if config.polish == "never":
-        return {"ran": False}
+        return T, {"ran": False}
     extent = robust_extent_mm(np.asarray(target))
     # With one channel left there is nothing to disagree with: auto keeps that channel as it is.
     disagreement = se3.max_motion_mm(channels["icp"], channels["ndt"], extent) if len(channels) == 2 else 0.0
     if config.polish == "auto" and (disagreement <= config.polish_trigger_mm or len(target) < config.polish_min_points):
-        return {"ran": False, "disagreement_mm": disagreement}
+        return T, {"ran": False, "disagreement_mm": disagreement}
     t0 = time.perf_counter()
     T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     kept = bool(se3.is_rigid(T_pol, 1e-4) and scores["polished"] <= scores["fused"])
-    return {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores,
-            "seconds": time.perf_counter() - t0, "T": T_pol}  # fmt: skip
+    info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores,
+            "seconds": time.perf_counter() - t0}  # fmt: skip
+    return (T_pol if kept else T), info
 
 
 def fuse_transforms(
@@ -790,10 +791,7 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
-    polish_info = _polish(source, target, T, valid, surface, check, config)
-    if polish_info.get("kept"):
-        T = polish_info.pop("T")
-    polish_info.pop("T", None)
+    T, polish_info = _polish(source, target, T, valid, surface, check, config)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(
