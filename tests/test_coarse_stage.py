@@ -58,3 +58,17 @@ def test_bad_input_names_the_cloud():
         coarse_align(good, np.zeros((5, 2)), CoarseConfig(use_network=False))
     with pytest.raises(ValueError, match="source"):
         coarse_align(np.full((50, 3), np.nan), good, CoarseConfig(use_network=False))
+
+
+def test_fallback_on_the_cached_level_clouds_recovers_a_large_rotation(big_rotation_pair):
+    # The coarse stage hands RANSAC its verifier's voxel level instead of downsampling the scans again.
+    from registration.coarse.fallback import pair_voxel_mm
+    from registration.preprocess import prepare
+
+    p = big_rotation_pair
+    pp = prepare(p.source, p.target, None)
+    v = pair_voxel_mm(pp.target, 2500)
+    r = global_register(pp.level("source", v)[0], pp.level("target", v)[0], voxel_mm=v, downsampled=True)
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
+    with pytest.raises(ValueError, match="voxel_mm"):
+        global_register(p.source, p.target, downsampled=True)

@@ -63,14 +63,25 @@ def fpfh(cloud: o3d.geometry.PointCloud, voxel: float, config: FallbackConfig):
 
 
 def global_register(
-    source: np.ndarray, target: np.ndarray, config: FallbackConfig | None = None, voxel_mm: float | None = None
+    source: np.ndarray,
+    target: np.ndarray,
+    config: FallbackConfig | None = None,
+    voxel_mm: float | None = None,
+    downsampled: bool = False,
 ) -> StageResult:
-    """FPFH + RANSAC (or FGR) of source onto target; T_target_source in mm, fitness/RMSE at the inlier distance."""
+    """FPFH + RANSAC (or FGR) of source onto target; T_target_source in mm, fitness/RMSE at the inlier distance.
+
+    `downsampled`: the clouds are already voxel centroids at `voxel_mm` (the coarse stage's cached level), so the
+    200k-point clouds are not copied and downsampled a second time.
+    """
     config = config or FallbackConfig()
     t0 = time.perf_counter()
+    if downsampled and voxel_mm is None:
+        raise ValueError("global_register: downsampled clouds need their voxel_mm")
     voxel = voxel_mm or pair_voxel_mm(target, config.target_points)
-    src = as_cloud(source).voxel_down_sample(voxel)
-    tgt = as_cloud(target).voxel_down_sample(voxel)
+    src, tgt = as_cloud(source), as_cloud(target)
+    if not downsampled:
+        src, tgt = src.voxel_down_sample(voxel), tgt.voxel_down_sample(voxel)
     if len(src.points) < 10 or len(tgt.points) < 10:
         return StageResult(config.method, np.eye(4), seconds=time.perf_counter() - t0, message="too few points")
     f_src, f_tgt = fpfh(src, voxel, config), fpfh(tgt, voxel, config)

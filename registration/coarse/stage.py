@@ -144,7 +144,12 @@ def coarse_align(
         add("centroid", _centroid_T(source, target))
     verified = max((h["fitness"] for h in hypotheses), default=0.0)
     if config.use_fallback == "always" or (config.use_fallback == "auto" and verified < config.accept_fitness):
-        g = global_register(source, target, config.fallback)
+        if config.fallback.target_points == config.verify_points:
+            # The verifier's voxel and its cached level clouds are the fallback's: no second scan of 200k points.
+            v = verify.voxel
+            g = global_register(p.level("source", v)[0], p.level("target", v)[0], config.fallback, v, downsampled=True)
+        else:
+            g = global_register(source, target, config.fallback)
         timings[config.fallback.method] = g.seconds
         add(config.fallback.method, g.T_target_source, raw_fitness=g.fitness)
 
