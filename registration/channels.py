@@ -10,7 +10,7 @@ running the two one after the other; the figures are in bench/results/fine.json 
 from __future__ import annotations
 
 import time
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import Literal
 
 import numpy as np
@@ -26,7 +26,8 @@ _threads: ThreadPoolExecutor | None = None
 _processes: ProcessPoolExecutor | None = None
 
 
-def _thread_pool() -> ThreadPoolExecutor:
+def channel_pool() -> ThreadPoolExecutor:
+    """The process's two channel threads (created on first use)."""
     global _threads
     if _threads is None:
         _threads = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mdr-channel")
@@ -55,6 +56,45 @@ def _ndt_in_child(source, target, init, config_json: str) -> StageResult:
     return ndt_mod.multiscale_ndt(source, target, init, NDTConfig.model_validate_json(config_json))
 
 
+def submit_channels(
+    source,
+    target,
+    init_T_target_source,
+    icp_config: ICPConfig | None = None,
+    ndt_config: NDTConfig | None = None,
+    prepared: Prepared | None = None,
+) -> tuple[Future, Future]:
+    """Start both channels on the shared two-thread pool; `collect_channels` waits for them.
+
+    Work submitted to `channel_pool()` after this queues behind the channels and starts on the first free
+    thread (NDT usually ends well before ICP): the pipeline builds the fusion's residual surface there.
+    """
+    p = _prepared(source, target, init_T_target_source, prepared)
+    pool = channel_pool()
+    return pool.submit(icp_mod.align_prepared, p, icp_config or ICPConfig()), pool.submit(
+        ndt_mod.align_prepared, p, ndt_config or NDTConfig()
+    )
+
+
+def collect_channels(futures: tuple[Future, Future], init_T_target_source) -> tuple[StageResult, StageResult]:
+    """(icp, ndt) from `submit_channels`; a channel that raised becomes a not-converged result, never an exception."""
+    t0 = time.perf_counter()
+    init = np.asarray(init_T_target_source, dtype=np.float64)
+    out = []
+    for method, fut in zip(("multiscale_icp", "multiscale_ndt"), futures, strict=True):
+        try:
+            out.append(fut.result())
+        except Exception as exc:
+            out.append(_failed(method, init, exc, time.perf_counter() - t0))
+    return out[0], out[1]
+
+
+def _prepared(source, target, init_T_target_source, prepared: Prepared | None) -> Prepared:
+    if prepared is not None:
+        return prepared.with_init(init_T_target_source)
+    return prepare(source, target, init_T_target_source)
+
+
 def run_channels(
     source,
     target,
@@ -72,10 +112,7 @@ def run_channels(
     """
     icp_config = icp_config or ICPConfig()
     ndt_config = ndt_config or NDTConfig()
-    if prepared is not None:
-        p = prepared.with_init(init_T_target_source)
-    else:
-        p = prepare(source, target, init_T_target_source)
+    p = _prepared(source, target, init_T_target_source, prepared)
     init = p.init_T_target_source
     t0 = time.perf_counter()
     if not parallel:
@@ -96,11 +133,7 @@ def run_channels(
             ("multiscale_ndt", pool.submit(_ndt_in_child, source, target, init, ndt_config.model_dump_json())),
         ]
     else:
-        pool = _thread_pool()
-        futures = [
-            ("multiscale_icp", pool.submit(icp_mod.align_prepared, p, icp_config)),
-            ("multiscale_ndt", pool.submit(ndt_mod.align_prepared, p, ndt_config)),
-        ]
+        return collect_channels(submit_channels(source, target, init, icp_config, ndt_config, p), init)
     out = []
     for method, fut in futures:
         try:

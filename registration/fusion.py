@@ -74,7 +74,10 @@ class FusionConfig(Config):
     alpha_offsets: list[float] = Field(default_factory=lambda: [-0.25, -0.1, 0.1, 0.25])
     n_eval_points: int = Field(3000, ge=100, description="source points the filter's iterations score")
     n_check_points: int = Field(12000, ge=100, description="source points of the final never-worse check")
-    max_target_points: int = Field(100000, ge=1000, description="target points kept for the residual surface")
+    # The residual ranks candidates a few um apart only on the dense target: on a 100k subset of a 200k scan its
+    # planes (8 neighbours) were wider and noisier and it picked GICP's answer over a better NDT one (2-6 um) on 2
+    # of 16 bench pairs (0 of 16 with the whole scan; 6 -> 2 of 16 on 16 other pairs); +0.09 s at 200k.
+    max_target_points: int = Field(250_000, ge=1000, description="target points kept for the residual surface")
     normal_k: int = Field(12, ge=5, description="neighbours for the target normals of the point-to-plane residual")
     # cached: 4.2 s -> ~1.1 s of fusion on a 200k pair; same picks within 5 um on 13 bench pairs.
     plane_mode: Literal["query", "cached"] = Field(
@@ -254,7 +257,7 @@ def make_triple(
 ) -> FusionTriple:
     """A training triple from a real pair run through both channels (features as fuse_transforms sees them)."""
     config = config or FusionConfig()
-    surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
+    surface = residual_surface(target, config)
     check = sample_points(source, config.n_check_points, config.seed)
     valid = {k: st.T_target_source for k, st in (("icp", icp), ("ndt", ndt)) if se3.is_rigid(st.T_target_source, 1e-4)}
     scores, _ = surface.common_scores(check, valid) if valid else ({}, None)
@@ -271,11 +274,22 @@ def make_triple(
     )
 
 
+def triple_pair_settings(
+    i: int, noise_levels_mm: tuple[float, ...], points_levels: tuple[int, ...] | None
+) -> tuple[float, int | None]:
+    """(noise_mm, points per view) of training pair i: noise cycles fastest, so every noise meets every density."""
+    noise = noise_levels_mm[i % len(noise_levels_mm)]
+    if not points_levels:
+        return noise, None
+    return noise, points_levels[(i // len(noise_levels_mm)) % len(points_levels)]
+
+
 def generate_triples(
     n: int,
     seed: int = 0,
     pair_overrides: dict | None = None,
     noise_levels_mm: tuple[float, ...] = (0.0, 0.05, 0.1),
+    points_levels: tuple[int, ...] | None = None,
     init_max_deg: float = 3.0,
     init_max_mm: float = 3.0,
     icp_config=None,
@@ -285,7 +299,8 @@ def generate_triples(
 ) -> list[FusionTriple]:
     """Training triples: generated pairs (make_pair) through the real channels from a coarse-sized initial error.
 
-    Pair i uses seed `seed + i` and noise noise_levels_mm[i % len]; the initial guess is the ground truth off by a
+    Pair i uses seed `seed + i`, noise noise_levels_mm[i % len] and, with points_levels, points_levels[(i // n_noise)
+    % len] points per view (every noise level meets every density); the initial guess is the ground truth off by a
     rotation U[0, init_max_deg] about a random axis through the part and a shift U[-init_max_mm, init_max_mm] per axis.
     """
     from registration.channels import run_channels
@@ -294,7 +309,9 @@ def generate_triples(
     out = []
     for i in range(n):
         s = seed + i
-        pair = make_pair(s, **{"noise_mm": noise_levels_mm[i % len(noise_levels_mm)], **(pair_overrides or {})})
+        noise, n_points = triple_pair_settings(i, noise_levels_mm, points_levels)
+        overrides = {"noise_mm": noise, **({"n_points": n_points} if n_points else {}), **(pair_overrides or {})}
+        pair = make_pair(s, **overrides)
         rng = np.random.default_rng([s, 23])
         R = se3.rotation_about_axis(se3.random_unit_vector(rng), rng.uniform(0, init_max_deg))
         # Rotate about the part (the aligned source centroid), not the sensor origin hundreds of mm away.
@@ -585,6 +602,12 @@ class ResidualSurface:
         return float(np.sqrt(np.mean(r[inl] ** 2))), float(inl.mean())
 
 
+def residual_surface(target: np.ndarray, config: FusionConfig | None = None) -> ResidualSurface:
+    """The fusion's residual surface of a target, as `fuse_transforms` builds it (same seed, same subset)."""
+    config = config or FusionConfig()
+    return ResidualSurface(target, config, np.random.default_rng(config.seed))
+
+
 def sample_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     """A fixed random subset of n points (all of them if fewer): the same seed gives the same subset."""
     points = np.asarray(points, dtype=np.float64)
@@ -754,11 +777,15 @@ def fuse_transforms(
     ndt: StageResult,
     config: FusionConfig | None = None,
     model: FusionModel | None = None,
+    surface: ResidualSurface | None = None,
 ) -> StageResult:
-    """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter."""
+    """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter.
+
+    `surface` (from `residual_surface(target, config)`) may be built ahead, e.g. while a channel still runs.
+    """
     t0 = time.perf_counter()
     config = config or FusionConfig()
-    surface = ResidualSurface(target, config, np.random.default_rng(config.seed))
+    surface = surface or residual_surface(target, config)
     check = sample_points(source, config.n_check_points, config.seed)
     channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
     valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4)}

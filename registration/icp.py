@@ -274,4 +274,3 @@ def polish_point_to_plane(
         ).transformation  # fmt: skip
         T = np.asarray(T).copy()
     return T
-

@@ -15,10 +15,10 @@ import open3d as o3d
 from pydantic import Field
 
 from registration import se3
-from registration.channels import run_channels
+from registration.channels import channel_pool, collect_channels, run_channels, submit_channels
 from registration.coarse import CoarseConfig, coarse_align, load_coarse_model
 from registration.config import Config
-from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model
+from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model, residual_surface
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
 from registration.preprocess import Prepared, as_points, prepare
@@ -160,11 +160,20 @@ def register(
     # both fine channels.
     prepared = prepare(source, target, None)
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared)
-    icp, ndt = run_channels(
-        source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
-        parallel=config.parallel, prepared=prepared,
-    )  # fmt: skip
-    fused = fuse_transforms(source, target, icp, ndt, config.fusion, model=models.fusion)
+    surface = None
+    if config.parallel:
+        futures = submit_channels(source, target, coarse.T_target_source, config.icp, config.ndt, prepared)
+        # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, ~0.1 s
+        # at 200k points) is built on the thread NDT frees, while ICP still runs.
+        surface_future = channel_pool().submit(residual_surface, target, config.fusion)
+        icp, ndt = collect_channels(futures, coarse.T_target_source)
+        surface = surface_future.result()
+    else:
+        icp, ndt = run_channels(
+            source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
+            parallel=False, prepared=prepared,
+        )  # fmt: skip
+    fused = fuse_transforms(source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface)
 
     error = None
     if not fused.converged or fused.fitness < config.min_fitness:

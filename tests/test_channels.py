@@ -70,3 +70,16 @@ def test_configs_reach_the_channels(pair):
 def test_bad_input_raises_before_the_channels():
     with pytest.raises(ValueError, match="target"):
         run_channels(np.zeros((100, 3)), np.zeros((100, 4)), np.eye(4))
+
+
+def test_work_queued_behind_the_channels_runs_and_a_raising_channel_is_a_result(pair):
+    from registration.channels import channel_pool, collect_channels, submit_channels
+
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    futures = submit_channels(pair.source, pair.target, init)
+    behind = channel_pool().submit(lambda: len(pair.target))  # what the pipeline does with the fusion surface
+    icp, ndt = collect_channels(futures, init)
+    assert behind.result() == len(pair.target) and icp.converged and ndt.converged
+    bad = channel_pool().submit(lambda: 1 / 0)
+    icp2, ndt2 = collect_channels((bad, futures[1]), init)
+    assert not icp2.converged and "ZeroDivisionError" in icp2.message and ndt2 is ndt

@@ -20,8 +20,10 @@ from registration.fusion import (
     fusion_features,
     load_fusion_model,
     make_triple,
+    residual_surface,
     sample_points,
     train_fusion,
+    triple_pair_settings,
 )
 from registration.icp import polish_point_to_plane
 from registration.preprocess import point_spacing_mm
@@ -221,3 +223,29 @@ def test_make_triple_features_match_fusion(views):
     triple = make_triple(source, target, icp, ndt, T_gt)
     assert triple.features.shape == (len(fusion_features(icp, ndt, 1.0, 1.0, 1.0)),)
     assert np.all(np.isfinite(triple.features)) and 10.0 < triple.radius_mm < 200.0
+
+
+def test_a_surface_built_ahead_gives_the_same_fusion(views):
+    # The pipeline builds the residual surface on a channel thread while ICP still runs: it must be the same one.
+    source, target, T_gt = views
+    rng = np.random.default_rng(8)
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.05, 0.05)), _stage("ndt", _perturb(T_gt, rng, 0.05, 0.05))
+    config = FusionConfig(use_model=False)
+    plain = fuse_transforms(source, target, icp, ndt, config)
+    ahead = fuse_transforms(source, target, icp, ndt, config, surface=residual_surface(target, config))
+    np.testing.assert_array_equal(plain.T_target_source, ahead.T_target_source)
+    assert plain.extra["filter"]["scores_mm"] == ahead.extra["filter"]["scores_mm"]
+
+
+def test_the_residual_surface_keeps_a_scanner_dense_target_whole():
+    # A 200k-point scan is scored on all its points (subsampling it cost picks a few um apart, see FusionConfig).
+    target = np.random.default_rng(0).uniform(0, 100, (200_000, 3))
+    assert len(residual_surface(target).points) == 200_000
+    assert len(residual_surface(target, FusionConfig(max_target_points=50_000)).points) == 50_000
+
+
+def test_triple_mix_meets_every_noise_level_at_every_density():
+    noise, points = (0.0, 0.05, 0.1), (20_000, 60_000, 200_000)
+    combos = [triple_pair_settings(i, noise, points) for i in range(9)]
+    assert sorted(combos) == sorted((n, p) for n in noise for p in points)
+    assert triple_pair_settings(4, noise, None) == (0.05, None)  # no mix: the generator's own default

@@ -13,7 +13,11 @@ def train_fusion_command(
     n_triples: int = typer.Option(300, "--n-triples", help="Training triples (the paper's 300)."),
     n_held_out: int = typer.Option(60, "--n-held-out", help="Held-out triples for the metrics."),
     seed: int = typer.Option(0, "--seed", help="Data seed: pair i uses seed + i."),
-    n_points: int = typer.Option(20_000, "--n-points", help="Points per generated view."),
+    n_points: list[int] = typer.Option(
+        [20_000, 60_000, 200_000],
+        "--n-points",
+        help="Points per generated view; repeat for a mix (each noise level meets each density).",
+    ),
     init_max_deg: float = typer.Option(3.0, "--init-max-deg", help="Coarse-sized initial rotation error (deg)."),
     init_max_mm: float = typer.Option(3.0, "--init-max-mm", help="Coarse-sized initial shift per axis (mm)."),
     config: Path | None = typer.Option(None, "--config", "-c", help="YAML from `medpnet config dump`."),
@@ -27,7 +31,7 @@ def train_fusion_command(
     pipeline = load_settings(config).pipeline
     fusion_cfg = pipeline.fusion.model_copy(update={"n_triples": n_triples})
     kwargs = dict(
-        pair_overrides={"n_points": n_points},
+        points_levels=tuple(n_points),
         init_max_deg=init_max_deg,
         init_max_mm=init_max_mm,
         icp_config=pipeline.icp,
@@ -42,7 +46,7 @@ def train_fusion_command(
         "generator": "registration.synthetic.make_pair + registration.channels.run_channels",
         "seed": seed,
         "held_out_seed": held_seed,
-        "n_points": n_points,
+        "n_points": list(n_points),
         "noise_levels_mm": [0.0, 0.05, 0.1],
         "init_max_deg": init_max_deg,
         "init_max_mm": init_max_mm,
