@@ -30,10 +30,12 @@ class CoarseConfig(Config):
     sampling: Literal["random", "fps"] = "random"
     torch_threads: int = Field(1, ge=0, description="threads for the network (0 = torch's default); see predict")
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
+    # auto at 0.9: on 80 uniform-SO(3) pairs the same 5 failures as always (at 0.8: 7), RANSAC ran on 59 of them
+    # and on 2-3 of 16 table 4 pairs; the stage 0.85 -> 0.69 s (6k points), ~0.8 -> 0.6 s (200k points).
     use_fallback: Literal["always", "auto", "never"] = Field(
-        "always", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
+        "auto", description="auto: run FPFH+RANSAC only when no hypothesis verifies with accept_fitness"
     )
-    accept_fitness: float = Field(0.8, ge=0, le=1, description="verified fitness that makes the fallback unneeded")
+    accept_fitness: float = Field(0.9, ge=0, le=1, description="verified fitness that makes the fallback unneeded")
     include_identity: bool = True
     include_centroid: bool = True
     verify_points: int = Field(2500, ge=100, description="downsampled target size for verification (sets the voxel)")
