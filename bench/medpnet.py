@@ -99,15 +99,44 @@ def _summarise(rows: list[dict]) -> dict:
     gt = np.array([r["gt_rmse_mm"] for r in rows])
     secs = np.array([r["seconds"] for r in rows])
     gt_f = np.where(np.isfinite(gt), gt, 1e6)
+    ok = (rot <= RECALL_ROT_DEG) & (gt_f <= RECALL_RMSE_MM)
     return {
         "n": len(rows),
         "rotation_rmse_deg": float(np.sqrt(np.mean(rot**2))),
         "rotation_median_deg": float(np.median(rot)),
         "gt_point_rmse_mm": float(np.sqrt(np.mean(gt_f**2))),
         "gt_point_median_mm": float(np.median(gt_f)),
-        "recall": float(np.mean((rot <= RECALL_ROT_DEG) & (gt_f <= RECALL_RMSE_MM))),
+        "recall": float(np.mean(ok)),
+        # Over the recalled pairs only (as registration benchmarks report RE/TE): one 180 deg flip otherwise sets
+        # the whole RMSE, and says nothing of how accurate the pairs that did register are.
+        "rotation_rmse_recalled_deg": float(np.sqrt(np.mean(rot[ok] ** 2))) if ok.any() else None,
+        "gt_point_rmse_recalled_mm": float(np.sqrt(np.mean(gt_f[ok] ** 2))) if ok.any() else None,
+        "failed_pairs": [int(i) for i in np.flatnonzero(~ok)],
         "seconds_mean": float(np.mean(secs)),
         "seconds_max": float(np.max(secs)),
+    }
+
+
+def _common_recalled(rows: dict) -> dict:
+    """MEDPNet vs the peer on the pairs both registered (recall): accuracy that a shared failure does not swamp."""
+    med, peer = rows["medpnet"], rows["open3d_fpfh_ransac_icp"]
+
+    def recalled(r):
+        return r["rot_deg"] <= RECALL_ROT_DEG and r["gt_rmse_mm"] <= RECALL_RMSE_MM
+
+    both = [i for i, (a, b) in enumerate(zip(med, peer, strict=True)) if recalled(a) and recalled(b)]
+    if not both:
+        return {"pairs": []}
+
+    def rms(rs, key):
+        return float(np.sqrt(np.mean([rs[i][key] ** 2 for i in both])))
+
+    return {
+        "pairs": both,
+        "medpnet_rotation_rmse_deg": rms(med, "rot_deg"),
+        "peer_rotation_rmse_deg": rms(peer, "rot_deg"),
+        "medpnet_gt_point_rmse_mm": rms(med, "gt_rmse_mm"),
+        "peer_gt_point_rmse_mm": rms(peer, "gt_rmse_mm"),
     }
 
 
@@ -151,7 +180,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     from registration.fusion import fuse_transforms
     from registration.pipeline import PipelineConfig, load_models, register
 
-    n_pairs = n_pairs or (3 if quick else 8)
+    n_pairs = n_pairs or (3 if quick else 16)
     # The full run uses scanner-like density: at 20k points a 500 mm part has ~5 mm spacing, and near-symmetric
     # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
     n_points = n_points or (8000 if quick else 200_000)
@@ -222,6 +251,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "peer_rotation_rmse_over_medpnet_noisy": peer["rotation_rmse_deg"] / max(med["rotation_rmse_deg"], 1e-9),
         "medpnet_recall_minus_peer_clean": medc["recall"] - peerc["recall"],
         "medpnet_recall_minus_peer_noisy": med["recall"] - peer["recall"],
+        "common_recalled": {c: _common_recalled(per_pair[c]) for c in per_pair},
     }
     targets = {
         "rotation_rmse_clean_le_0.1deg": medc["rotation_rmse_deg"] <= 0.1,
