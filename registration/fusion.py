@@ -112,6 +112,18 @@ class FusionConfig(Config):
     # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
     # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm).
     polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
+    # The polish is the full-resolution point-to-plane minimum; the check scores a 12k-point sample on 8-neighbour
+    # planes, which barely see a slide along a flat part: on a noisy cover it rejected a polish from 0.206 to
+    # 0.017 mm (GT) by 0.3 %. A move that large with a score that close is such a slide, so it is kept; a small
+    # move must score lower (within 0.5 % a 7.2 um pose became 8.8 um, and 15.7 um became 22.4 um).
+    polish_slide_mm: float = Field(
+        0.05,
+        ge=0,
+        description="a polish that moves the points more than this (RMS, mm) is a slide the check barely sees",
+    )
+    polish_slide_tolerance: float = Field(
+        0.005, ge=0, description="a slide is kept unless it scores worse than the fused pose by more than this"
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the MLP
@@ -753,7 +765,10 @@ def epsilon_filter(
 
 
 def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config):
-    """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower."""
+    """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
+
+    A polish that slides the part further than polish_slide_mm needs only to score within polish_slide_tolerance.
+    """
     if config.polish == "never":
         return T, {"ran": False}
     extent = robust_extent_mm(np.asarray(target))
@@ -764,8 +779,12 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     t0 = time.perf_counter()
     T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
-    kept = bool(se3.is_rigid(T_pol, 1e-4) and scores["polished"] <= scores["fused"])
-    info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores,
+    moved = float("inf")
+    if se3.is_rigid(T_pol, 1e-4):  # RMS motion of the check points: a pose change, not a corner's swing
+        moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_pol, check) - se3.apply(T, check)) ** 2, axis=1))))
+    slack = config.polish_slide_tolerance if moved > config.polish_slide_mm else 0.0
+    kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + slack))
+    info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,
             "seconds": time.perf_counter() - t0}  # fmt: skip
     return (T_pol if kept else T), info
 

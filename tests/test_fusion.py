@@ -209,7 +209,8 @@ def test_auto_polish_runs_only_when_the_channels_disagree_and_never_scores_worse
     fused = fuse_transforms(source, target, icp, ndt, config)
     pol = fused.extra["polish"]
     assert pol["ran"] and pol["disagreement_mm"] > config.polish_trigger_mm
-    assert pol["scores_mm"]["polished" if pol["kept"] else "fused"] <= pol["scores_mm"]["fused"]
+    slack = config.polish_slide_tolerance if pol["moved_mm"] > config.polish_slide_mm else 0.0
+    assert pol["kept"] == (pol["scores_mm"]["polished"] <= pol["scores_mm"]["fused"] * (1 + slack))
     never = fuse_transforms(source, target, icp, ndt, config.model_copy(update={"polish": "never"}))
     err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("p", fused), ("n", never))}
     assert err["p"] <= err["n"] + 1e-9  # dense clean views: the polish only moves towards the truth here
@@ -249,3 +250,19 @@ def test_triple_mix_meets_every_noise_level_at_every_density():
     combos = [triple_pair_settings(i, noise, points) for i in range(9)]
     assert sorted(combos) == sorted((n, p) for n in noise for p in points)
     assert triple_pair_settings(4, noise, None) == (0.05, None)  # no mix: the generator's own default
+
+
+def test_a_polish_that_slides_the_part_needs_only_score_within_the_slide_tolerance(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(5)
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.2, 0.4)), _stage("ndt", _perturb(T_gt, rng, 0.2, 0.4))
+    base = FusionConfig(use_model=False, polish="always", polish_min_points=1000)
+    # Counted as a slide (any move), a polish is kept within a huge tolerance; never a slide, only if it scores lower.
+    strict = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_slide_mm": 1e9}))
+    slide = fuse_transforms(
+        source, target, icp, ndt, base.model_copy(update={"polish_slide_mm": 0.0, "polish_slide_tolerance": 10.0})
+    )
+    assert slide.extra["polish"]["kept"] and slide.extra["polish"]["moved_mm"] > 0
+    sp, ss = strict.extra["polish"], slide.extra["polish"]
+    assert sp["kept"] == (sp["scores_mm"]["polished"] <= sp["scores_mm"]["fused"])
+    np.testing.assert_allclose(ss["scores_mm"]["polished"], sp["scores_mm"]["polished"])
