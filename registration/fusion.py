@@ -116,6 +116,11 @@ class FusionConfig(Config):
     # planes, which barely see a slide along a flat part: on a noisy cover it rejected a polish from 0.206 to
     # 0.017 mm (GT) by 0.3 %. A move that large with a score that close is such a slide, so it is kept; a small
     # move must score lower (within 0.5 % a 7.2 um pose became 8.8 um, and 15.7 um became 22.4 um).
+    # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
+    # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
+    polish_min_fitness: float = Field(
+        0.5, ge=0, le=1, description="auto polishes only a fused pose with at least this inlier fraction"
+    )
     polish_slide_mm: float = Field(
         0.05,
         ge=0,
@@ -776,6 +781,9 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     disagreement = se3.max_motion_mm(channels["icp"], channels["ndt"], extent) if len(channels) == 2 else 0.0
     if config.polish == "auto" and (disagreement <= config.polish_trigger_mm or len(target) < config.polish_min_points):
         return T, {"ran": False, "disagreement_mm": disagreement}
+    fitness = surface.inlier_stats(se3.apply(T, check))[1]
+    if config.polish == "auto" and fitness < config.polish_min_fitness:
+        return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
     T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})

@@ -266,3 +266,14 @@ def test_a_polish_that_slides_the_part_needs_only_score_within_the_slide_toleran
     sp, ss = strict.extra["polish"], slide.extra["polish"]
     assert sp["kept"] == (sp["scores_mm"]["polished"] <= sp["scores_mm"]["fused"])
     np.testing.assert_allclose(ss["scores_mm"]["polished"], sp["scores_mm"]["polished"])
+
+
+def test_auto_polish_skips_a_fused_pose_that_does_not_fit(views):
+    # Both channels far off (no coarse stage, or no overlap): the local polish would only burn time.
+    source, target, T_gt = views
+    config = FusionConfig(use_model=False, polish_min_points=1000)
+    off = [se3.make_T(None, v) @ T_gt for v in ((90.0, 0.0, 0.0), (0.0, 95.0, 0.0))]
+    fused = fuse_transforms(source, target, _stage("icp", off[0]), _stage("ndt", off[1]), config)
+    pol = fused.extra["polish"]
+    assert pol["ran"] is False and pol["disagreement_mm"] > config.polish_trigger_mm
+    assert pol["fitness"] < config.polish_min_fitness
