@@ -128,16 +128,9 @@ def run_channels(
         return results[0], results[1]
     if mode == "processes":
         pool = _process_pool()
-        futures = [
-            ("multiscale_icp", pool.submit(_icp_in_child, source, target, init, icp_config.model_dump_json())),
-            ("multiscale_ndt", pool.submit(_ndt_in_child, source, target, init, ndt_config.model_dump_json())),
-        ]
-    else:
-        return collect_channels(submit_channels(source, target, init, icp_config, ndt_config, p), init)
-    out = []
-    for method, fut in futures:
-        try:
-            out.append(fut.result())
-        except Exception as exc:
-            out.append(_failed(method, init, exc, time.perf_counter() - t0))
-    return out[0], out[1]
+        futures = (
+            pool.submit(_icp_in_child, source, target, init, icp_config.model_dump_json()),
+            pool.submit(_ndt_in_child, source, target, init, ndt_config.model_dump_json()),
+        )
+        return collect_channels(futures, init)
+    return collect_channels(submit_channels(source, target, init, icp_config, ndt_config, p), init)

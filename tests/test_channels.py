@@ -83,3 +83,12 @@ def test_work_queued_behind_the_channels_runs_and_a_raising_channel_is_a_result(
     bad = channel_pool().submit(lambda: 1 / 0)
     icp2, ndt2 = collect_channels((bad, futures[1]), init)
     assert not icp2.converged and "ZeroDivisionError" in icp2.message and ndt2 is ndt
+
+
+def test_processes_mode_gives_the_threads_answer(pair):
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    a = run_channels(pair.source, pair.target, init, mode="processes")
+    b = run_channels(pair.source, pair.target, init)
+    for x, y in zip(a, b, strict=True):
+        assert x.method == y.method and x.converged
+        assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-3
