@@ -11,7 +11,7 @@ from prefect_ray.context import remote_options
 from flows.reprocess import _section, _settings, run_spec
 from flows.runtime import settings_task_runner
 from tasks.stages import icp_task, ndt_task
-from tasks.training import fit_fusion_task, generated_pair_task, triple_task
+from tasks.training import fit_fusion_task, generated_pair_task, triple_pair_config, triple_task
 
 ARTIFACT_KEY = "train-fusion-report"
 HELD_OUT_SEED_OFFSET = 10_000_000  # held-out pairs never share a seed (part) with training pairs
@@ -34,8 +34,8 @@ def _submit_triple(seed: int, pair_config: dict, spec, config):
 def train_fusion(
     n_triples: int = 300,
     held_out: int = 60,
-    points_per_view: int = 8000,
-    noise_mm: float = 0.1,
+    points_per_view: int | list[int] = [20_000, 60_000, 200_000],  # noqa: B006 - Prefect shows the default
+    noise_mm: float | list[float] = [0.0, 0.05, 0.1],  # noqa: B006
     seed: int = 0,
     workdir: str | None = None,
 ) -> dict:
@@ -48,10 +48,16 @@ def train_fusion(
     config = _section(settings, "flows", FlowsConfig)
     storage = _section(settings, "storage", StorageConfig).resolved(settings.workdir)
     spec = run_spec(settings)
-    pair_config = {"n_points": points_per_view, "noise_mm": noise_mm, "rotation": "none", "translation": "none"}
+    # The mix the shipped model was trained on (`medpnet train fusion`): a challenger trained and scored on one
+    # density only could beat the champion there and be promoted while worse at the scanner's 200k points.
+    points = tuple(points_per_view) if isinstance(points_per_view, list) else (points_per_view,)
+    noises = tuple(noise_mm) if isinstance(noise_mm, list) else (noise_mm,)
+
     seeds = [seed * 100_000 + i for i in range(n_triples)]
     held_seeds = [HELD_OUT_SEED_OFFSET + seed * 100_000 + i for i in range(held_out)]
-    futures = [_submit_triple(s, pair_config, spec, config) for s in seeds + held_seeds]
+    configs = [triple_pair_config(i, noises, points) for i in range(n_triples)]
+    configs += [triple_pair_config(i, noises, points) for i in range(held_out)]
+    futures = [_submit_triple(s, c, spec, config) for s, c in zip(seeds + held_seeds, configs, strict=True)]
     triples, failed = [], []
     for s, fut in zip(seeds + held_seeds, futures, strict=True):
         fut.wait()
@@ -64,7 +70,8 @@ def train_fusion(
     logger.info(f"{len(train)} training and {len(held)} held-out triples ({len(failed)} pairs failed)")
     data_info = {
         "generator": "registration.synthetic.make_pair",
-        "pair_config": pair_config,
+        "points_per_view": list(points),
+        "noise_levels_mm": list(noises),
         "seeds": [seed, n_triples],
     }
     with remote_options(num_cpus=1, max_retries=0):

@@ -17,6 +17,15 @@ def _perturbation(rng: np.random.Generator, max_deg: float, max_mm: float) -> np
     return se3.make_T(se3.rotation_about_axis(axis, rng.uniform(0, max_deg)), rng.uniform(-max_mm, max_mm, 3))
 
 
+def triple_pair_config(i: int, noise_levels_mm: tuple[float, ...], points_levels: tuple[int, ...]) -> dict:
+    """make_pair settings of training pair i: the noise / density mix of `medpnet train fusion` (every noise at
+    every density), posed at the identity (the triple's initial error is added by generated_pair_task)."""
+    from registration.fusion import triple_pair_settings
+
+    noise, n_points = triple_pair_settings(i, noise_levels_mm, points_levels)
+    return {"n_points": n_points, "noise_mm": noise, "rotation": "none", "translation": "none"}
+
+
 @stage_task("generate-pair")
 def generated_pair_task(
     seed: int, pair_config: dict, init_max_deg: float = 3.0, init_max_mm: float = 3.0, pair_name: str = ""

@@ -277,3 +277,16 @@ def test_auto_polish_skips_a_fused_pose_that_does_not_fit(views):
     pol = fused.extra["polish"]
     assert pol["ran"] is False and pol["disagreement_mm"] > config.polish_trigger_mm
     assert pol["fitness"] < config.polish_min_fitness
+
+
+def test_the_retraining_flow_uses_the_cli_training_mix():
+    from tasks.training import triple_pair_config
+
+    configs = [triple_pair_config(i, (0.0, 0.1), (2000, 4000)) for i in range(4)]
+    assert sorted((c["noise_mm"], c["n_points"]) for c in configs) == [
+        (0.0, 2000),
+        (0.0, 4000),
+        (0.1, 2000),
+        (0.1, 4000),
+    ]
+    assert all(c["rotation"] == "none" and c["translation"] == "none" for c in configs)
