@@ -112,15 +112,15 @@ class FusionConfig(Config):
     # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
     # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm).
     polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
-    # The polish is the full-resolution point-to-plane minimum; the check scores a 12k-point sample on 8-neighbour
-    # planes, which barely see a slide along a flat part: on a noisy cover it rejected a polish from 0.206 to
-    # 0.017 mm (GT) by 0.3 %. A move that large with a score that close is such a slide, so it is kept; a small
-    # move must score lower (within 0.5 % a 7.2 um pose became 8.8 um, and 15.7 um became 22.4 um).
     # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
     # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
     polish_min_fitness: float = Field(
         0.5, ge=0, le=1, description="auto polishes only a fused pose with at least this inlier fraction"
     )
+    # The polish is the full-resolution point-to-plane minimum; the check scores a 12k-point sample on 8-neighbour
+    # planes, which barely see a slide along a flat part: on a noisy cover it rejected a polish from 0.206 to
+    # 0.017 mm (GT) by 0.3 %. A move that large with a score that close is such a slide, so it is kept; a small
+    # move must score lower (within 0.5 % a 7.2 um pose became 8.8 um, and 15.7 um became 22.4 um).
     polish_slide_mm: float = Field(
         0.05,
         ge=0,
