@@ -25,7 +25,7 @@ import open3d as o3d
 import torch
 from pydantic import Field
 
-from registration import se3
+from registration import metrics, se3
 from registration.config import Config
 from registration.icp import polish_point_to_plane
 from registration.preprocess import point_spacing_mm, robust_extent_mm
@@ -787,9 +787,8 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     t0 = time.perf_counter()
     T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
-    moved = float("inf")
-    if se3.is_rigid(T_pol, 1e-4):  # RMS motion of the check points: a pose change, not a corner's swing
-        moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_pol, check) - se3.apply(T, check)) ** 2, axis=1))))
+    # RMS motion of the check points: a pose change, not a corner's swing.
+    moved = metrics.gt_point_rmse_mm(check, T_pol, T) if se3.is_rigid(T_pol, 1e-4) else float("inf")
     slack = config.polish_slide_tolerance if moved > config.polish_slide_mm else 0.0
     kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + slack))
     info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,

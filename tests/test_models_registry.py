@@ -171,3 +171,14 @@ def test_models_command(tmp_path, shipped, monkeypatch):
     assert json.loads(res.output)["version"] == "v1" and json.loads(res.output)["metrics"] == {"rmse_mm": 0.03}
     res = run.invoke(app, ["models", "promote", "fusion", "v7", "--root", root])
     assert res.exit_code == 2 and "no version 'v7'" in res.output
+
+
+def test_the_registry_falls_back_to_the_files_registration_loads_by_default():
+    # Two places name the shipped weights; a new version must change both, or the registry serves the old one.
+    from registration.coarse.model import shipped_weights_path
+    from registration.fusion import DEFAULT_MODEL
+    from storage.models import SHIPPED_DIR, SHIPPED_WEIGHTS
+
+    assert (SHIPPED_DIR / SHIPPED_WEIGHTS["coarse"]).resolve() == shipped_weights_path().resolve()
+    assert (SHIPPED_DIR / SHIPPED_WEIGHTS["fusion"]).resolve() == DEFAULT_MODEL.resolve()
+    assert shipped_weights_path().is_file() and DEFAULT_MODEL.is_file()
