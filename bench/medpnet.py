@@ -113,6 +113,7 @@ def _summarise(rows: list[dict]) -> dict:
         "gt_point_rmse_recalled_mm": float(np.sqrt(np.mean(gt_f[ok] ** 2))) if ok.any() else None,
         "failed_pairs": [int(i) for i in np.flatnonzero(~ok)],
         "seconds_mean": float(np.mean(secs)),
+        "seconds_median": float(np.median(secs)),
         "seconds_max": float(np.max(secs)),
     }
 
@@ -245,6 +246,12 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "fused_ge_better_channel_fraction": fused_ge,
         "fused_le_better_channel_strict_fraction": fused_ge_strict,
         "end_to_end_200k_seconds": timing["seconds_mean"],
+        # Every table 4 pair, clean and noisy, at the protocol's density (200k unless --quick): the e2e pairs above
+        # are two, these are all, with the polish where it runs.
+        "medpnet_table4_seconds_median": float(
+            np.median([r["seconds"] for c in per_pair.values() for r in c["medpnet"]])
+        ),
+        "medpnet_table4_seconds_mean": float(np.mean([r["seconds"] for c in per_pair.values() for r in c["medpnet"]])),
         "peer_time_over_medpnet_clean": peerc["seconds_mean"] / medc["seconds_mean"],
         "peer_time_over_medpnet_noisy": peer["seconds_mean"] / med["seconds_mean"],
         "peer_rotation_rmse_over_medpnet_clean": peerc["rotation_rmse_deg"] / max(medc["rotation_rmse_deg"], 1e-9),

@@ -117,17 +117,18 @@ class FusionConfig(Config):
     polish_min_fitness: float = Field(
         0.5, ge=0, le=1, description="auto polishes only a fused pose with at least this inlier fraction"
     )
-    # The polish is the full-resolution point-to-plane minimum; the check scores a 12k-point sample on 8-neighbour
-    # planes, which barely see a slide along a flat part: on a noisy cover it rejected a polish from 0.206 to
-    # 0.017 mm (GT) by 0.3 %. A move that large with a score that close is such a slide, so it is kept; a small
-    # move must score lower (within 0.5 % a 7.2 um pose became 8.8 um, and 15.7 um became 22.4 um).
-    polish_slide_mm: float = Field(
-        0.05,
-        ge=0,
-        description="a polish that moves the points more than this (RMS, mm) is a slide the check barely sees",
+    polish_gates_spacings: list[float] = Field(
+        [1.5, 0.5], description="the polish's correspondence gates, coarse to fine, in target point spacings"
     )
-    polish_slide_tolerance: float = Field(
-        0.005, ge=0, description="a slide is kept unless it scores worse than the fused pose by more than this"
+    polish_max_iterations: int = Field(5, ge=1, description="point-to-plane iterations per polish gate")
+    # The polish is the full-resolution point-to-plane minimum over every point; the check scores a 12k-point sample
+    # on 8-neighbour planes, noise-limited at a micrometre or two and blind to slides along flat parts, so it is a
+    # guard against a polish gone wrong, not a ranking of micrometres: on a noisy cover it rejected a polish from
+    # 0.206 to 0.017 mm (GT) by 0.3 %, on another from 0.025 to 0.006 mm. Within 0.5 % on the 32 table 4 pairs
+    # with the half-spacing gate, against the old 4 / 1.5-spacing polish that had to score lower: noisy GT RMSE
+    # 0.0093 -> 0.0079 mm, 4 pairs better (0.025 -> 0.006, 0.0056 -> 0.0010 mm), 2 covers worse (0.017 -> 0.024, 1 um).
+    polish_tolerance: float = Field(
+        0.005, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
     )
 
 
@@ -772,7 +773,7 @@ def epsilon_filter(
 def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config):
     """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
 
-    A polish that slides the part further than polish_slide_mm needs only to score within polish_slide_tolerance.
+    "Scores lower" within polish_tolerance: the polish is the better estimate, the check only guards against a bad one.
     """
     if config.polish == "never":
         return T, {"ran": False}
@@ -785,12 +786,14 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     if config.polish == "auto" and fitness < config.polish_min_fitness:
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
-    T_pol = polish_point_to_plane(source, target, T, point_spacing_mm(np.asarray(target), extent))
+    T_pol = polish_point_to_plane(
+        source, target, T, point_spacing_mm(np.asarray(target), extent),
+        gates_spacings=tuple(config.polish_gates_spacings), max_iterations=config.polish_max_iterations,
+    )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.
     moved = metrics.gt_point_rmse_mm(check, T_pol, T) if se3.is_rigid(T_pol, 1e-4) else float("inf")
-    slack = config.polish_slide_tolerance if moved > config.polish_slide_mm else 0.0
-    kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + slack))
+    kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + config.polish_tolerance))
     info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,
             "seconds": time.perf_counter() - t0}  # fmt: skip
     return (T_pol if kept else T), info

@@ -257,12 +257,16 @@ def polish_point_to_plane(
     spacing_mm: float,
     normal_spacings: float = 3.0,
     normals_max_nn: int = 30,
-    gates_spacings: tuple[float, ...] = (4.0, 1.5),
-    max_iterations: int = 30,
+    gates_spacings: tuple[float, ...] = (1.5, 0.5),
+    max_iterations: int = 5,
 ) -> np.ndarray:
     """Full-resolution point-to-plane ICP from an already close pose: every point, 30-neighbour normals, gates of a
-    few point spacings. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
-    0.68 mm off), the dense cloud's edges and holes hold it (0.010 mm); it costs about 1 s at 200k points."""
+    point spacing or so. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
+    0.68 mm off), the dense cloud's edges and holes hold it (0.010 mm). The last gate is half a spacing: wider gates
+    pair points past the other view's edge with tilted boundary normals, a bias of 5-17 um on clean pairs that 0.5
+    spacings removes (32 table 4 pairs, polished from the fused pose: GT RMSE 0.0016 mm clean, median 0.0025 mm
+    noisy). Its accuracy is that of all the points (a 100k source subset: noisy median 0.0042 mm); it costs 1.5-2 s
+    at 200k points (30-neighbour normals 0.6 s, then ~90 ms an iteration)."""
     src, tgt = to_cloud(source), to_cloud(target)
     search = o3d.geometry.KDTreeSearchParamHybrid(radius=normal_spacings * spacing_mm, max_nn=normals_max_nn)
     tgt.estimate_normals(search)

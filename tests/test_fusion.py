@@ -209,8 +209,7 @@ def test_auto_polish_runs_only_when_the_channels_disagree_and_never_scores_worse
     fused = fuse_transforms(source, target, icp, ndt, config)
     pol = fused.extra["polish"]
     assert pol["ran"] and pol["disagreement_mm"] > config.polish_trigger_mm
-    slack = config.polish_slide_tolerance if pol["moved_mm"] > config.polish_slide_mm else 0.0
-    assert pol["kept"] == (pol["scores_mm"]["polished"] <= pol["scores_mm"]["fused"] * (1 + slack))
+    assert pol["kept"] == (pol["scores_mm"]["polished"] <= pol["scores_mm"]["fused"] * (1 + config.polish_tolerance))
     never = fuse_transforms(source, target, icp, ndt, config.model_copy(update={"polish": "never"}))
     err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("p", fused), ("n", never))}
     assert err["p"] <= err["n"] + 1e-9  # dense clean views: the polish only moves towards the truth here
@@ -252,20 +251,19 @@ def test_triple_mix_meets_every_noise_level_at_every_density():
     assert triple_pair_settings(4, noise, None) == (0.05, None)  # no mix: the generator's own default
 
 
-def test_a_polish_that_slides_the_part_needs_only_score_within_the_slide_tolerance(views):
+def test_the_polish_is_kept_within_its_tolerance_and_only_then(views):
     source, target, T_gt = views
     rng = np.random.default_rng(5)
     icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.2, 0.4)), _stage("ndt", _perturb(T_gt, rng, 0.2, 0.4))
     base = FusionConfig(use_model=False, polish="always", polish_min_points=1000)
-    # Counted as a slide (any move), a polish is kept within a huge tolerance; never a slide, only if it scores lower.
-    strict = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_slide_mm": 1e9}))
-    slide = fuse_transforms(
-        source, target, icp, ndt, base.model_copy(update={"polish_slide_mm": 0.0, "polish_slide_tolerance": 10.0})
-    )
-    assert slide.extra["polish"]["kept"] and slide.extra["polish"]["moved_mm"] > 0
-    sp, ss = strict.extra["polish"], slide.extra["polish"]
+    strict = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_tolerance": 0.0}))
+    loose = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_tolerance": 10.0}))
+    sp, lp = strict.extra["polish"], loose.extra["polish"]
+    assert lp["kept"] and lp["moved_mm"] > 0
     assert sp["kept"] == (sp["scores_mm"]["polished"] <= sp["scores_mm"]["fused"])
-    np.testing.assert_allclose(ss["scores_mm"]["polished"], sp["scores_mm"]["polished"])
+    np.testing.assert_allclose(lp["scores_mm"]["polished"], sp["scores_mm"]["polished"])
+    # Kept, the polish is the fused answer, and from 0.2-0.4 mm off on dense clean views it lands near the truth.
+    assert metrics.gt_point_rmse_mm(source, loose.T_target_source, T_gt) < 0.02
 
 
 def test_auto_polish_skips_a_fused_pose_that_does_not_fit(views):
