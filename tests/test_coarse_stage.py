@@ -72,3 +72,23 @@ def test_fallback_on_the_cached_level_clouds_recovers_a_large_rotation(big_rotat
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
     with pytest.raises(ValueError, match="voxel_mm"):
         global_register(p.source, p.target, downsampled=True)
+
+
+def test_finalists_that_verified_to_one_pose_are_not_rescored():
+    # A small rotation: identity and the centroid guess both verify to the truth; nothing is left to decide.
+    p = make_pair(
+        3_500_002, family="bracket", n_points=6000, noise_mm=0.05, rotation="fixed", rotation_deg=4.0,
+        translation="uniform", max_translation_mm=2.0,
+    )  # fmt: skip
+    cfg = CoarseConfig(use_network=False, use_fallback="never", symmetry_flips=False)
+    r = coarse_align(p.source, p.target, cfg)
+    hyps = {h["name"]: h for h in r.extra["hypotheses"]}
+    assert set(hyps) == {"identity", "centroid"}
+    assert se3.max_motion_mm(se3.from_list(hyps["identity"]["T_target_source"]),
+                             se3.from_list(hyps["centroid"]["T_target_source"]), 100.0) < 0.05  # fmt: skip
+    assert "fine_rescore_runs" not in r.extra["timings"]
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    # Two distinct poses near the top fitness are still re-scored at the finer voxel.
+    flipped = coarse_align(p.source, p.target, cfg.model_copy(update={"symmetry_flips": True, "finalist_margin": 1.0}))
+    assert flipped.extra["timings"]["fine_rescore_runs"] >= 2
+    assert metrics.rotation_error_deg(flipped.T_target_source, p.T_target_source) < 1.0

@@ -166,20 +166,25 @@ def coarse_align(
     # (holes, bosses, ribs) break the near-symmetries; highest fine fitness wins, ties to the lower residual.
     top = max(h["fitness"] for h in hypotheses)
     finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
-    if len(finalists) > 1 and config.fine_factor > 1:
-        fine = _Verifier(p, config, voxel=verify.voxel / config.fine_factor)
+    fine_voxel = verify.voxel / config.fine_factor
+    # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
+    # when all finalists are one pose there is nothing to decide (0.13-0.16 s of the 200k-point budget saved).
+    groups: list[tuple[np.ndarray, list[dict]]] = []
+    for h in finalists:
+        T_h = se3.from_list(h["T_target_source"])
+        group = next((g for g in groups if se3.max_motion_mm(g[0], T_h, p.extent_mm) < 0.1 * fine_voxel), None)
+        if group is None:
+            groups.append((T_h, [h]))
+        else:
+            group[1].append(h)
+    if len(groups) > 1 and config.fine_factor > 1:
+        fine = _Verifier(p, config, voxel=fine_voxel)
         t = time.perf_counter()
-        # Hypotheses that verified to the same pose (identity, centroid and the network often do) are re-scored once.
-        done: list[tuple[np.ndarray, dict]] = []
-        for h in finalists:
-            T_h = se3.from_list(h["T_target_source"])
-            twin = next((r for T_r, r in done if se3.max_motion_mm(T_r, T_h, p.extent_mm) < 0.1 * fine.voxel), None)
-            if twin is None:
-                T_f, f_fit, f_rmse = fine(T_h)
-                twin = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f)}
-                done.append((T_h, twin))
-            h.update(twin)
-        timings["fine_rescore_runs"] = len(done)
+        for T_g, members in groups:
+            T_f, f_fit, f_rmse = fine(T_g)
+            for h in members:
+                h.update({"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f)})
+        timings["fine_rescore_runs"] = len(groups)
         timings["fine_rescore"] = time.perf_counter() - t
         top_f = max(h["fine_fitness"] for h in finalists)
         best = min((h for h in finalists if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
