@@ -70,12 +70,22 @@ def _summary(name: str, result) -> str:
         f"{k} {s.fitness:.2f}/{s.rmse_mm:.3f}mm/{s.seconds:.2f}s" for k, s in result.stages.items() if k != "fused"
     )
     w = result.fusion_weights
-    return (
+    lines = [
         f"{name}: fitness {result.fitness:.3f}, rmse {result.rmse_mm:.4f} mm, {result.seconds:.2f} s; "
         f"rotation {se3.rotation_angle_deg(T[:3, :3]):.3f} deg, translation {shift:.3f} mm; "
-        f"weights icp {w.get('icp', float('nan')):.2f} / ndt {w.get('ndt', float('nan')):.2f}\n"
-        f"  stages (fitness/rmse/time): {stages}"
-    )
+        f"weights icp {w.get('icp', float('nan')):.2f} / ndt {w.get('ndt', float('nan')):.2f}",
+        # Each stage's rmse is its own measure (ICP: point-to-point on its final subsets, about a point spacing).
+        f"  stages (fitness/own rmse/time): {stages}",
+    ]
+    fused = result.stages.get("fused")
+    extra = fused.extra if fused is not None else {}
+    if extra.get("channel_scores_mm"):
+        # One measure for all: the fusion's truncated point-to-plane residual on the target surface.
+        scores = ", ".join(f"{k} {v:.4f}" for k, v in extra["channel_scores_mm"].items())
+        pol = extra.get("polish", {})
+        polish = "kept" if pol.get("kept") else ("not kept" if pol.get("ran") else "not run")
+        lines.append(f"  on the target surface: {scores}, fused {fused.rmse_mm:.4f} mm; polish {polish}")
+    return "\n".join(lines)
 
 
 def _settings(config_path: Path | None):
