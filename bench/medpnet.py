@@ -239,6 +239,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))
     med, peer = table["noisy"]["medpnet"], table["noisy"]["open3d_fpfh_ransac_icp"]
     medc, peerc = table["clean"]["medpnet"], table["clean"]["open3d_fpfh_ransac_icp"]
+    table4_secs = [r["seconds"] for rows in per_pair.values() for r in rows["medpnet"]]
     ratios = {
         "medpnet_rotation_rmse_clean_deg": medc["rotation_rmse_deg"],
         "medpnet_rotation_rmse_noisy_deg": med["rotation_rmse_deg"],
@@ -248,10 +249,8 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "end_to_end_200k_seconds": timing["seconds_mean"],
         # Every table 4 pair, clean and noisy, at the protocol's density (200k unless --quick): the e2e pairs above
         # are two, these are all, with the polish where it runs.
-        "medpnet_table4_seconds_median": float(
-            np.median([r["seconds"] for c in per_pair.values() for r in c["medpnet"]])
-        ),
-        "medpnet_table4_seconds_mean": float(np.mean([r["seconds"] for c in per_pair.values() for r in c["medpnet"]])),
+        "medpnet_table4_seconds_median": float(np.median(table4_secs)),
+        "medpnet_table4_seconds_mean": float(np.mean(table4_secs)),
         "peer_time_over_medpnet_clean": peerc["seconds_mean"] / medc["seconds_mean"],
         "peer_time_over_medpnet_noisy": peer["seconds_mean"] / med["seconds_mean"],
         "peer_rotation_rmse_over_medpnet_clean": peerc["rotation_rmse_deg"] / max(medc["rotation_rmse_deg"], 1e-9),
