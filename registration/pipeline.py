@@ -43,6 +43,14 @@ class PipelineConfig(Config):
     prior_fitness_slack: float = Field(
         0.02, ge=0, le=1, description="keep a given prior when it verifies within this fitness of the best hypothesis"
     )
+    # A robot reports the view pose to a degree or so; a winner a quarter turn away is a symmetry of the part, not the
+    # pose (a pump body: the truth verified at 0.75 fitness from its view overlap, the quarter turn at 0.91).
+    prior_max_rotation_deg: float | None = Field(
+        10.0, gt=0, description="a winner further than this from a prior that verifies is a symmetry: keep the prior"
+    )
+    prior_min_fitness_ratio: float = Field(
+        0.7, ge=0, le=1, description="the prior verifies when its fitness is at least this x the winner's"
+    )
 
 
 @dataclass
@@ -97,19 +105,38 @@ def sample_mesh(
     return np.asarray(mesh.sample_points_uniformly(n).points)
 
 
-def _prefer_prior(coarse: StageResult, slack: float) -> None:
-    """Keep the robot-pose hypothesis when it verifies within `slack` fitness of the winner.
+def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
+    """Keep the robot-pose hypothesis when it verifies within `prior_fitness_slack` of the winner, or when the winner
+    is further than `prior_max_rotation_deg` from it and the prior verified in place (its short ICP moved it less
+    than that) with at least `prior_min_fitness_ratio` of the winner's fitness.
 
     A one-sided scan of a near-symmetric part fits its flip as well (measured: 180 deg off at the same fitness
-    against a CAD model); geometry cannot tell them apart, the robot pose can.
+    against a CAD model) or better (a quarter turn of a pump body); geometry cannot tell them apart, the robot pose
+    can. A prior that fits far worse than the winner (a wrong pose reported, another fixture) leaves the geometry's
+    choice.
     """
     prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
-    if prior is None or coarse.extra.get("chosen") == "prior" or prior["fitness"] < coarse.fitness - slack:
+    if prior is None or coarse.extra.get("chosen") == "prior":
         return
-    coarse.T_target_source = se3.from_list(prior["T_target_source"])
+    T_prior = se3.from_list(prior["T_target_source"])
+
+    def apart_deg(T_a, T_b):
+        return se3.rotation_angle_deg((T_a @ se3.invert(T_b))[:3, :3])
+
+    gate = config.prior_max_rotation_deg
+    # A prior verifies in place: its short ICP moved it by about the robot's error, not off to another fit.
+    in_place = gate is not None and apart_deg(T_prior, se3.from_list(prior["T_initial"])) <= gate
+    fits = prior["fitness"] >= config.prior_min_fitness_ratio * coarse.fitness
+    if prior["fitness"] >= coarse.fitness - config.prior_fitness_slack:
+        why = f"within {config.prior_fitness_slack} of the best"
+    elif in_place and fits and apart_deg(coarse.T_target_source, T_prior) > gate:
+        why = f"the winner is {apart_deg(coarse.T_target_source, T_prior):.0f} deg from it: a symmetry"
+    else:
+        return
+    coarse.T_target_source = T_prior
     coarse.fitness, coarse.rmse_mm = float(prior["fitness"]), float(prior["rmse_mm"])
     coarse.extra["chosen"] = "prior"
-    coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, within {slack} of the best)"
+    coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, {why})"
 
 
 def coarse_stage(
@@ -129,7 +156,7 @@ def coarse_stage(
         prepared=prepared,
     )  # fmt: skip
     if prior_T_target_source is not None:
-        _prefer_prior(coarse, config.prior_fitness_slack)
+        _prefer_prior(coarse, config)
     return coarse
 
 

@@ -87,3 +87,39 @@ def test_no_overlap_is_an_error_not_a_confident_answer(config, models):
     res = register(blob, pair.target, config, models)
     assert res.error is not None and "overlap" in res.error
     assert not res.stages["fused"].converged
+
+
+def _so3_pump_body():
+    # A bench SO(3) pair (coarse test split, pair 57): a quarter turn of the pump body out-fits the truth at 6k points.
+    from registration.coarse.train import SPLIT_SEEDS
+
+    return make_pair(SPLIT_SEEDS["test"] + 10_057, n_points=6000, noise_mm=0.1, rotation="uniform",
+                     scale_range=(0.95, 1.05))  # fmt: skip
+
+
+def test_a_robot_prior_outvotes_a_symmetry_of_the_part(config, models):
+    from registration.pipeline import coarse_stage
+
+    pair = _so3_pump_body()
+    rng = np.random.default_rng(0)
+    # A robot reports the view pose to a couple of degrees and millimetres.
+    prior = se3.make_T(se3.rotation_about_axis(rng.normal(size=3), 2.0), rng.normal(0, 3.0, 3)) @ pair.T_target_source
+    geometry = coarse_stage(pair.source, pair.target, config, models)
+    assert metrics.rotation_error_deg(geometry.T_target_source, pair.T_target_source) > 45.0  # the symmetry wins
+    trusted = coarse_stage(pair.source, pair.target, config, models, prior)
+    assert trusted.extra["chosen"] == "prior" and "symmetry" in trusted.message
+    assert metrics.rotation_error_deg(trusted.T_target_source, pair.T_target_source) < 2.0
+    # Without the rule, the fitter quarter turn is kept over the prior.
+    free = config.model_copy(update={"prior_max_rotation_deg": None})
+    assert metrics.rotation_error_deg(coarse_stage(pair.source, pair.target, free, models, prior).T_target_source,
+                                      pair.T_target_source) > 45.0  # fmt: skip
+
+
+def test_a_wrong_robot_prior_does_not_outvote_the_geometry(config, models):
+    from registration.pipeline import coarse_stage
+
+    pair = make_pair(3_500_010, family="bracket", n_points=6000, noise_mm=0.1, rotation="uniform")
+    wrong = se3.make_T(se3.rotation_about_axis([0.3, -1.0, 0.5], 90.0), [20.0, 0.0, -10.0]) @ pair.T_target_source
+    r = coarse_stage(pair.source, pair.target, config, models, wrong)
+    assert r.extra["chosen"] != "prior"
+    assert metrics.rotation_error_deg(r.T_target_source, pair.T_target_source) < 10.0
