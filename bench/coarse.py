@@ -3,7 +3,9 @@ attention cost (time and peak memory of the attention alone and of the whole net
 
 Pairs come from the test split of `registration.synthetic.make_pair` (seeds never used in training or validation).
 Conditions: `table1` (each Euler angle U[0, 60 deg], translation U[-150, 150] mm, scale 0.95-1.05, noise) and
-`uniform_so3` (any rotation), where the coarse stage's fallback and verification must catch the network.
+`uniform_so3` (any rotation), where the coarse stage's fallback and verification must catch the network;
+`coarse_stage_prior` is the pipeline's coarse stage given a robot-pose prior (the truth 2 deg about a random axis
+and N(0, 3 mm) per axis off), as the nightly flow gets one from the robot's reported view poses.
 Peak memory is the resident-set growth during the call, sampled every millisecond, with glibc told to return
 every large block to the OS (so freed tensors do not hide later peaks).
 """
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 from bench.common import write_results
-from registration import metrics
+from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
 from registration.coarse.model import load_coarse_model, shipped_weights_path
@@ -98,6 +100,13 @@ def _pairs(n: int, rotation: str, points: int, offset: int):
     ]
 
 
+def robot_prior(pair, k: int, rotation_deg: float = 2.0, translation_mm: float = 3.0) -> np.ndarray:
+    """The pair's truth as a robot would report it: rotation_deg about a random axis, N(0, translation_mm) per axis."""
+    rng = np.random.default_rng([TEST_SEED, k])
+    R = se3.rotation_about_axis(rng.normal(size=3), rotation_deg)
+    return se3.make_T(R, rng.normal(0.0, translation_mm, 3)) @ pair.T_target_source
+
+
 def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list) -> dict:
     T_gt = [p.T_target_source for p in pairs]
     rot = [metrics.rotation_error_deg(a, b) for a, b in zip(T_est, T_gt, strict=True)]
@@ -134,6 +143,13 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
             elif method in ("fpfh_ransac", "fgr"):
                 cfg = FallbackConfig(method="ransac" if method == "fpfh_ransac" else "fgr")
                 r, s = _timed(lambda p=p, cfg=cfg: global_register(p.source, p.target, cfg))
+                T = r.T_target_source
+            elif method == "coarse_stage_prior":
+                from registration.pipeline import Models, PipelineConfig, coarse_stage
+
+                m = Models(coarse=models["efficient_dcp"], fusion=None)
+                pr = robot_prior(p, len(Ts))
+                r, s = _timed(lambda p=p, m=m, pr=pr: coarse_stage(p.source, p.target, PipelineConfig(), m, pr))
                 T = r.T_target_source
             else:  # coarse_stage
                 r, s = _timed(
@@ -175,7 +191,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "uniform_so3",
         _pairs(n_so3, "uniform", points, 10_000),
         models,
-        ["efficient_dcp", "coarse_stage"],
+        ["efficient_dcp", "coarse_stage", "coarse_stage_prior"],
         n_so3,
         progress,
     )
@@ -211,6 +227,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "network_memory_dot_over_efficient_4096": mem("network", "dot", 4096)
         / max(mem("network", "efficient", 4096), 1e-3),
         "coarse_stage_within_10deg_uniform_so3": get("coarse_stage", "uniform_so3", "within_10deg"),
+        "coarse_stage_prior_within_10deg_uniform_so3": get("coarse_stage_prior", "uniform_so3", "within_10deg"),
         "coarse_stage_within_10deg_table1": get("coarse_stage", "table1", "within_10deg"),
     }
     result = {
