@@ -119,18 +119,15 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     if prior is None or coarse.extra.get("chosen") == "prior":
         return
     T_prior = se3.from_list(prior["T_target_source"])
-
-    def apart_deg(T_a, T_b):
-        return se3.rotation_angle_deg((T_a @ se3.invert(T_b))[:3, :3])
-
     gate = config.prior_max_rotation_deg
     # A prior verifies in place: its short ICP moved it by about the robot's error, not off to another fit.
-    in_place = gate is not None and apart_deg(T_prior, se3.from_list(prior["T_initial"])) <= gate
+    moved = se3.geodesic_rotation_error_deg(T_prior[:3, :3], se3.from_list(prior["T_initial"])[:3, :3])
+    apart = se3.geodesic_rotation_error_deg(coarse.T_target_source[:3, :3], T_prior[:3, :3])
     fits = prior["fitness"] >= config.prior_min_fitness_ratio * coarse.fitness
     if prior["fitness"] >= coarse.fitness - config.prior_fitness_slack:
         why = f"within {config.prior_fitness_slack} of the best"
-    elif in_place and fits and apart_deg(coarse.T_target_source, T_prior) > gate:
-        why = f"the winner is {apart_deg(coarse.T_target_source, T_prior):.0f} deg from it: a symmetry"
+    elif gate is not None and moved <= gate and fits and apart > gate:
+        why = f"the winner is {apart:.0f} deg from it: a symmetry"
     else:
         return
     coarse.T_target_source = T_prior
