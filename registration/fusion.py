@@ -292,6 +292,10 @@ def make_triple(
     )
 
 
+# The noise mix of the fusion's training pairs (sigma, mm): the shipped model's and every retraining's.
+TRIPLE_NOISE_LEVELS_MM = (0.0, 0.05, 0.1)
+
+
 def triple_pair_settings(
     i: int, noise_levels_mm: tuple[float, ...], points_levels: tuple[int, ...] | None
 ) -> tuple[float, int | None]:
@@ -306,7 +310,7 @@ def generate_triples(
     n: int,
     seed: int = 0,
     pair_overrides: dict | None = None,
-    noise_levels_mm: tuple[float, ...] = (0.0, 0.05, 0.1),
+    noise_levels_mm: tuple[float, ...] = TRIPLE_NOISE_LEVELS_MM,
     points_levels: tuple[int, ...] | None = None,
     init_max_deg: float = 3.0,
     init_max_mm: float = 3.0,

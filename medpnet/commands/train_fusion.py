@@ -26,7 +26,7 @@ def train_fusion_command(
     """Train the fusion MLP on generated pairs run through the real ICP and NDT channels (a few minutes)."""
     from medpnet.progress import bar
     from medpnet.settings import load_settings
-    from registration.fusion import generate_triples, train_fusion
+    from registration.fusion import TRIPLE_NOISE_LEVELS_MM, generate_triples, train_fusion
 
     pipeline = load_settings(config).pipeline
     fusion_cfg = pipeline.fusion.model_copy(update={"n_triples": n_triples})
@@ -47,7 +47,7 @@ def train_fusion_command(
         "seed": seed,
         "held_out_seed": held_seed,
         "n_points": list(n_points),
-        "noise_levels_mm": [0.0, 0.05, 0.1],
+        "noise_levels_mm": list(TRIPLE_NOISE_LEVELS_MM),
         "init_max_deg": init_max_deg,
         "init_max_mm": init_max_mm,
         "icp_config": pipeline.icp.fingerprint(),
