@@ -27,6 +27,9 @@ from registration import metrics, se3
 RECALL_ROT_DEG = 1.0
 RECALL_RMSE_MM = 1.0
 ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better channel
+# The fusion's accuracy setting, measured beside the default on the same channels: polish whenever the channels
+# disagree by more than 0.01 mm (FusionConfig.polish_trigger_mm; the default 0.05 keeps the 2 s budget).
+ACCURACY_POLISH_TRIGGER_MM = 0.01
 METHODS = ("dcp_v2", "efficient_dcp", "icp", "ndt", "mdr", "medpnet", "open3d_fpfh_ransac_icp")
 
 
@@ -186,6 +189,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
     n_points = n_points or (8000 if quick else 200_000)
     config = PipelineConfig()
+    accuracy_fusion = config.fusion.model_copy(update={"polish_trigger_mm": ACCURACY_POLISH_TRIGGER_MM})
     models, load_s = _timed(lambda: load_models(config))
     dcp_v2 = _dcp_v2_model()
     if dcp_v2 is not None:
@@ -205,6 +209,10 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
             rows["medpnet"].append({**_errors(pair, res.T_target_source), "seconds": s, "error": res.error})
             e = {k: _errors(pair, res.stages[k].T_target_source)["gt_rmse_mm"] for k in ("icp", "ndt", "fused")}
             better = min(e["icp"], e["ndt"])
+            acc, acc_s = _timed(
+                lambda: fuse_transforms(src, tgt, res.stages["icp"], res.stages["ndt"], accuracy_fusion, models.fusion)  # noqa: B023
+            )
+            acc_err = _errors(pair, acc.T_target_source)
             abl.append(
                 {
                     "pair": i,
@@ -214,6 +222,14 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
                     "fused_mm": e["fused"],
                     "fused_minus_better_mm": e["fused"] - better,
                     "fused_ge_better": bool(e["fused"] <= better + ABLATION_TOL_MM),
+                    "accuracy_setting": {
+                        "fused_mm": acc_err["gt_rmse_mm"],
+                        "rot_deg": acc_err["rot_deg"],
+                        "fused_ge_better": bool(acc_err["gt_rmse_mm"] <= better + ABLATION_TOL_MM),
+                        "polished": bool(acc.extra.get("polish", {}).get("kept", False)),
+                        "fusion_seconds": acc_s,
+                        "default_fusion_seconds": res.stages["fused"].seconds,
+                    },
                     "alpha": res.fusion_weights.get("ndt"),
                     "picked": res.stages["fused"].extra.get("filter", {}).get("picked"),
                 }
@@ -234,9 +250,11 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         per_pair[cond] = {m: r for m, r in rows.items() if r}
 
     timing = _end_to_end(config, models, n=1 if quick else 2)
+    timing_accuracy = _end_to_end(config.model_copy(update={"fusion": accuracy_fusion}), models, n=1 if quick else 2)
     all_abl = [a for rows in ablation.values() for a in rows]
     fused_ge = float(np.mean([a["fused_ge_better"] for a in all_abl]))
     fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))
+    accuracy_setting = _accuracy_setting(ablation)
     med, peer = table["noisy"]["medpnet"], table["noisy"]["open3d_fpfh_ransac_icp"]
     medc, peerc = table["clean"]["medpnet"], table["clean"]["open3d_fpfh_ransac_icp"]
     table4_secs = [r["seconds"] for rows in per_pair.values() for r in rows["medpnet"]]
@@ -245,6 +263,8 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "medpnet_rotation_rmse_noisy_deg": med["rotation_rmse_deg"],
         "medpnet_gt_point_rmse_noisy_mm": med["gt_point_rmse_mm"],
         "fused_ge_better_channel_fraction": fused_ge,
+        "fused_ge_better_channel_fraction_accuracy_setting": accuracy_setting["fused_ge_better_fraction"],
+        "end_to_end_200k_seconds_accuracy_setting": timing_accuracy["seconds_mean"],
         "fused_le_better_channel_strict_fraction": fused_ge_strict,
         "end_to_end_200k_seconds": timing["seconds_mean"],
         # Every table 4 pair, clean and noisy, at the protocol's density (200k unless --quick): the e2e pairs above
@@ -291,13 +311,40 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "model_load_seconds": load_s,
         "config_fingerprint": config.fingerprint(),
         "table4": table,
-        "ablation": {"fused_ge_better_fraction": fused_ge, "strict_fraction": fused_ge_strict, "pairs": ablation},
+        "ablation": {
+            "fused_ge_better_fraction": fused_ge,
+            "strict_fraction": fused_ge_strict,
+            "accuracy_setting": accuracy_setting,
+            "pairs": ablation,
+        },
         "end_to_end_200k": timing,
+        "end_to_end_200k_accuracy_setting": timing_accuracy,
         "ratios": ratios,
         "targets": targets,
         "per_pair": per_pair,
     }
     return write_results(out, result)
+
+
+def _accuracy_setting(ablation: dict) -> dict:
+    """The fusion with polish_trigger_mm = ACCURACY_POLISH_TRIGGER_MM on the same channels: ablation, accuracy, cost."""
+    rows = [a["accuracy_setting"] for r in ablation.values() for a in r]
+    out = {
+        "polish_trigger_mm": ACCURACY_POLISH_TRIGGER_MM,
+        "fused_ge_better_fraction": float(np.mean([a["fused_ge_better"] for a in rows])),
+        "polished_fraction": float(np.mean([a["polished"] for a in rows])),
+        # Fusion seconds over the default's on the same pair: what the setting adds to each pair end to end.
+        "added_seconds_mean": float(np.mean([a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows])),
+        "added_seconds_median": float(np.median([a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows])),
+    }
+    for cond, r in ablation.items():
+        mm = np.array([a["accuracy_setting"]["fused_mm"] for a in r])
+        deg = np.array([a["accuracy_setting"]["rot_deg"] for a in r])
+        out[cond] = {
+            "gt_point_rmse_mm": float(np.sqrt(np.mean(mm**2))),
+            "rotation_rmse_deg": float(np.sqrt(np.mean(deg**2))),
+        }
+    return out
 
 
 def _end_to_end(config, models, n: int) -> dict:

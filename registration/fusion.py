@@ -106,6 +106,10 @@ class FusionConfig(Config):
     polish: Literal["auto", "always", "never"] = Field(
         "auto", description="auto: only when the channels disagree by more than polish_trigger_mm"
     )
+    # The residual cannot tell channels 0.013-0.034 mm apart: on the 32 table 4 pairs 3 of them picked the worse
+    # channel by 4-8 um. 0.01 mm polishes 21 of the 32 and fuses at least as well as the better channel on all 32,
+    # but adds 0.7-1 s to each (2.6 s end to end on a 200k pair): 0.05 keeps the 2 s budget, 0.01 is the accuracy
+    # setting (`bench medpnet` measures both).
     polish_trigger_mm: float = Field(
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )
@@ -120,15 +124,21 @@ class FusionConfig(Config):
     polish_gates_spacings: list[float] = Field(
         [1.5, 0.5], description="the polish's correspondence gates, coarse to fine, in target point spacings"
     )
-    polish_max_iterations: int = Field(5, ge=1, description="point-to-plane iterations per polish gate")
+    # The pose to polish lies between channels that agree to their disagreement: a gate much wider than that only
+    # costs a 200k-point association (0.1-0.2 s). A first gate of this x the disagreement, between the listed ones.
+    polish_gate_disagreements: float = Field(
+        3.0, ge=0, description="first polish gate = this x the channels' disagreement, within polish_gates_spacings"
+    )
+    polish_max_associations: int = Field(
+        3, ge=1, description="nearest-neighbour associations per polish gate (each solved to its minimum)"
+    )
     # The polish is the full-resolution point-to-plane minimum over every point; the check scores a 12k-point sample
     # on 8-neighbour planes, noise-limited at a micrometre or two and blind to slides along flat parts, so it is a
-    # guard against a polish gone wrong, not a ranking of micrometres: on a noisy cover it rejected a polish from
-    # 0.206 to 0.017 mm (GT) by 0.3 %, on another from 0.025 to 0.006 mm. Within 0.5 % on the 32 table 4 pairs
-    # with the half-spacing gate, against the old 4 / 1.5-spacing polish that had to score lower: noisy GT RMSE
-    # 0.0093 -> 0.0079 mm, 4 pairs better (0.025 -> 0.006, 0.0056 -> 0.0010 mm), 2 covers worse (0.017 -> 0.024, 1 um).
+    # guard against a polish gone wrong, not a ranking of micrometres: on the 21 table 4 pairs the polish runs on,
+    # polished / fused scores were 0.997-1.004 whatever the polish gained, and 1.012 on a cover it took from 0.0146
+    # to 0.0045 mm GT (0.5 % rejected that one); a polish in a wrong basin scores worse by far more than 2 %.
     polish_tolerance: float = Field(
-        0.005, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
+        0.02, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
     )
 
 
@@ -504,8 +514,8 @@ class ResidualSurface:
             target = target[rng.choice(len(target), config.max_target_points, replace=False)]
         self.points = target
         self.k = min(config.normal_k, len(target))
-        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
-        self._nns.knn_index()
+        self.index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
+        self.index.knn_index()
         self._normals = np.full((len(target), 3), np.nan)
         self._centroids = np.full((len(target), 3), np.nan)
         self._plane_normals = np.full((len(target), 3), np.nan)
@@ -519,7 +529,7 @@ class ResidualSurface:
         self.tangent_weight = config.tangent_weight if self.plane_k > 1 else 0.0
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        idx, d2 = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
+        idx, d2 = self.index.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
         return idx.numpy(), d2.numpy()
 
     def normals(self, idx: np.ndarray) -> np.ndarray:
@@ -790,16 +800,23 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     if config.polish == "auto" and fitness < config.polish_min_fitness:
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
+    spacing = point_spacing_mm(np.asarray(target), extent)
+    gates = list(config.polish_gates_spacings)
+    if len(channels) == 2 and len(gates) > 1 and config.polish_gate_disagreements > 0:
+        first = min(gates[0], config.polish_gate_disagreements * disagreement / spacing)
+        gates = [first, *gates[1:]] if first > gates[-1] else gates[-1:]
+    # The surface's kNN index is the whole target's unless the target was past max_target_points.
+    index = surface.index if len(surface.points) == len(target) else None
     T_pol = polish_point_to_plane(
-        source, target, T, point_spacing_mm(np.asarray(target), extent),
-        gates_spacings=tuple(config.polish_gates_spacings), max_iterations=config.polish_max_iterations,
+        source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
+        target_index=index,
     )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.
     moved = metrics.gt_point_rmse_mm(check, T_pol, T) if se3.is_rigid(T_pol, 1e-4) else float("inf")
     kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + config.polish_tolerance))
     info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,
-            "seconds": time.perf_counter() - t0}  # fmt: skip
+            "gates_spacings": gates, "seconds": time.perf_counter() - t0}  # fmt: skip
     return (T_pol if kept else T), info
 
 

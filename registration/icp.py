@@ -255,26 +255,73 @@ def polish_point_to_plane(
     target: np.ndarray,
     T_target_source: np.ndarray,
     spacing_mm: float,
-    normal_spacings: float = 3.0,
-    normals_max_nn: int = 30,
+    normal_spacings: float = 2.5,
+    normals_max_nn: int = 20,
     gates_spacings: tuple[float, ...] = (1.5, 0.5),
-    max_iterations: int = 5,
+    max_associations: int = 3,
+    reassociate_spacings: float = 0.05,
+    gauss_newton_steps: int = 2,
+    target_index: o3d.core.nns.NearestNeighborSearch | None = None,
+    target_normals: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Full-resolution point-to-plane ICP from an already close pose: every point, 30-neighbour normals, gates of a
+    """Full-resolution point-to-plane ICP from an already close pose: every point, 20-neighbour normals, gates of a
     point spacing or so. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
     0.68 mm off), the dense cloud's edges and holes hold it (0.010 mm). The last gate is half a spacing: wider gates
     pair points past the other view's edge with tilted boundary normals, a bias of 5-17 um on clean pairs that 0.5
-    spacings removes (32 table 4 pairs, polished from the fused pose: GT RMSE 0.0016 mm clean, median 0.0025 mm
-    noisy). Its accuracy is that of all the points (a 100k source subset: noisy median 0.0042 mm); it costs 1.5-2 s
-    at 200k points (30-neighbour normals 0.6 s, then ~90 ms an iteration)."""
-    src, tgt = to_cloud(source), to_cloud(target)
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=normal_spacings * spacing_mm, max_nn=normals_max_nn)
-    tgt.estimate_normals(search)
-    T = np.asarray(T_target_source, dtype=np.float64)
+    spacings removes. Its accuracy is that of all the points (a 100k source subset: noisy median 0.0042 mm instead
+    of 0.0025 on the 32 table 4 pairs).
+
+    The cost is the nearest-neighbour queries of 200k points, so the correspondences are fixed once per gate and
+    solved by Gauss-Newton to their minimum; a gate associates again only while that moved the points more than
+    `reassociate_spacings` (the start is the fused pose, usually within 0.03 mm: one association a gate). Open3D's
+    ICP re-associated on each of its 5 + 5 iterations. Normals are the other half of the cost: 20 neighbours within
+    2.5 spacings instead of 30 within 3 cost 0.1 s less at 200k points for the same accuracy; 10 neighbours doubled the
+    noisy GT error (a point's own noise tilts a small neighbourhood's plane towards it).
+    `target_index` is a prebuilt kNN index of `target` (the fusion's residual surface has one); `target_normals`
+    replaces the normal estimate.
+    """
+    source = np.ascontiguousarray(source, dtype=np.float64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    if target_index is None:
+        target_index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
+        target_index.knn_index()
+    if target_normals is None:
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(target))
+        cloud.estimate_normals(max_nn=normals_max_nn, radius=normal_spacings * spacing_mm)
+        normals = cloud.point.normals.numpy().astype(np.float64, copy=False)
+    else:
+        normals = np.asarray(target_normals, dtype=np.float64)
+    # A point with too few neighbours for a plane has no usable normal: it takes no part.
+    usable = np.isfinite(normals).all(axis=1) & (np.einsum("ij,ij->i", normals, normals) > 0.5)
+    T = np.asarray(T_target_source, dtype=np.float64).copy()
     for gate in gates_spacings:
-        T = reg.registration_icp(
-            src, tgt, gate * spacing_mm, T, reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=max_iterations),
-        ).transformation  # fmt: skip
-        T = np.asarray(T).copy()
+        for _ in range(max_associations):
+            q = se3.apply(T, source)
+            idx, d2 = target_index.knn_search(o3d.core.Tensor(q), 1)
+            idx, d2 = idx.numpy()[:, 0], d2.numpy()[:, 0]
+            keep = (d2 <= (gate * spacing_mm) ** 2) & usable[idx]
+            if keep.sum() < 6:
+                return T
+            p, y, n = source[keep], target[idx[keep]], normals[idx[keep]]
+            T_new = _point_to_plane_fixed(p, y, n, T, gauss_newton_steps)
+            moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_new, p) - q[keep]) ** 2, axis=1))))
+            T = T_new
+            if moved < reassociate_spacings * spacing_mm:
+                break
+    return T
+
+
+def _point_to_plane_fixed(p: np.ndarray, y: np.ndarray, n: np.ndarray, T: np.ndarray, steps: int) -> np.ndarray:
+    """Gauss-Newton on fixed correspondences p -> (y, n): min sum (n . (T p - y))^2, linearized about their centroid
+    (rotation about the centroid decouples it from translation: a well-conditioned 6x6 system)."""
+    c = y.mean(axis=0)
+    C, C_inv = se3.make_T(t=c), se3.make_T(t=-c)
+    for _ in range(steps):
+        q = se3.apply(T, p) - c
+        r = np.einsum("ij,ij->i", q - (y - c), n)
+        J = np.hstack([np.cross(q, n), n])
+        xi = -np.linalg.solve(J.T @ J + 1e-12 * np.eye(6), J.T @ r)
+        T = se3.compose(C, se3.exp_se3(xi), C_inv, T)
+        if np.linalg.norm(xi[:3]) < 1e-9 and np.linalg.norm(xi[3:]) < 1e-7:
+            break
     return T

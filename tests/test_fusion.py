@@ -288,3 +288,30 @@ def test_the_retraining_flow_uses_the_cli_training_mix():
         (0.1, 4000),
     ]
     assert all(c["rotation"] == "none" and c["translation"] == "none" for c in configs)
+
+
+def test_the_polish_gate_follows_the_channels_disagreement(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(11)
+    config = FusionConfig(use_model=False, polish="always", polish_min_points=1000)
+    spacing = point_spacing_mm(target)
+    near = _perturb(T_gt, rng, 0.002, 0.01)
+    # Channels a few um apart: the pose is within the final half-spacing gate, the wide one would only cost time.
+    close = fuse_transforms(source, target, _stage("icp", T_gt), _stage("ndt", near), config).extra["polish"]
+    assert close["gates_spacings"] == [config.polish_gates_spacings[-1]]
+    far = _perturb(T_gt, rng, 0.3, 0.5)
+    wide = fuse_transforms(source, target, _stage("icp", T_gt), _stage("ndt", far), config).extra["polish"]
+    first = wide["gates_spacings"][0]
+    assert len(wide["gates_spacings"]) == 2 and config.polish_gates_spacings[-1] < first
+    assert first == pytest.approx(min(config.polish_gates_spacings[0], 3.0 * wide["disagreement_mm"] / spacing))
+
+
+def test_the_polish_on_a_prebuilt_index_is_the_same_polish(views):
+    source, target, T_gt = views
+    T0 = se3.make_T(se3.rot_z(0.02), [0.1, 0.05, 0.0]) @ T_gt
+    spacing = point_spacing_mm(target)
+    index = residual_surface(target).index
+    own = polish_point_to_plane(source, target, T0, spacing)
+    shared = polish_point_to_plane(source, target, T0, spacing, target_index=index)
+    np.testing.assert_allclose(own, shared, atol=1e-12)
+    assert metrics.gt_point_rmse_mm(source, shared, T_gt) < 0.01 < metrics.gt_point_rmse_mm(source, T0, T_gt)
