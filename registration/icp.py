@@ -11,7 +11,7 @@ one chunk moves the transform less than the level's tolerance: that is the per-l
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -59,6 +59,10 @@ class ICPConfig(Config):
     final_noise_sigmas: float = Field(
         3.0, ge=0, description="the final level's max distance is at least this x the previous level's residual RMSE"
     )
+    # numpy: the same iterations as Open3D's on plane covariances, with a closed-form whitening (see _PlaneGICP).
+    final_gicp_backend: Literal["numpy", "open3d"] = Field(
+        "numpy", description="the final level's GICP: numpy (closed-form plane whitening) or Open3D's"
+    )
     kernel: Literal["tukey", "huber", "none"] = "tukey"
     kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
     normals_max_nn: int = Field(12, ge=5)
@@ -92,7 +96,7 @@ def _level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig, noi
         radius = max(2.5 * voxel, 4.0 * (noise_mm or 0.0))
     else:
         radius = 2.5 * voxel
-    key = ("icp", final, round(voxel, 9), round(radius, 9), gicp, config.normals_max_nn,
+    key = ("icp", final, round(voxel, 9), round(radius, 9), gicp, config.normals_max_nn, config.final_gicp_backend,
            config.final_target_points, config.final_source_points, config.seed)  # fmt: skip
     source, target = p.cached_clouds(key, lambda: _make_level_clouds(p, voxel, final, config, radius, gicp))
     return source, target, voxel
@@ -110,6 +114,7 @@ def _make_level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig
     target.estimate_normals(search)
     if gicp:
         source.estimate_normals(search)
+    if gicp and not (final and config.final_gicp_backend == "numpy"):
         # GICP's plane covariances, I - (1 - eps) n n^T, set once per level: Open3D would otherwise
         # re-estimate them (20-neighbour normals for the source) on every chunk.
         for cloud in (source, target):
@@ -117,6 +122,106 @@ def _make_level_clouds(p: Prepared, voxel: float, final: bool, config: ICPConfig
             cov = np.eye(3)[None] - (1.0 - _GICP_EPS) * n[:, :, None] * n[:, None, :]
             cloud.covariances = o3d.utility.Matrix3dVector(cov)
     return source, target
+
+
+class _Result(NamedTuple):
+    """What the loop reads from an Open3D RegistrationResult."""
+
+    transformation: np.ndarray
+    fitness: float
+    inlier_rmse: float
+
+
+class _PlaneGICP:
+    """Open3D's generalized ICP on plane covariances (I - (1 - eps) n n^T), in numpy with a closed-form whitening.
+
+    The same iteration as `registration_generalized_icp`: nearest target point within the gate, residual whitened by
+    W = (C_target + R C_source R^T)^(-1/2), robust weights per whitened component, one Gauss-Newton step, the
+    result evaluated at the new pose. Open3D takes W by a 3 x 3 matrix square root per point (33 ms an iteration
+    at 20k points); with two plane covariances M = 2 I - (1 - eps)(u u^T + v v^T) has the eigenvectors
+    (u +- v) / |u +- v| (eigenvalues 2 - (1 - eps)(1 +- u.v)) and u x v (2), so W is closed-form (~12 ms).
+    """
+
+    def __init__(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_dist: float):
+        self.p = np.asarray(source.points, dtype=np.float64)
+        self.n_s = np.asarray(source.normals, dtype=np.float64)
+        self.y = np.asarray(target.points, dtype=np.float64)
+        self.n_t = np.asarray(target.normals, dtype=np.float64)
+        self.max_dist = max_dist
+        self.index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.y))
+        self.index.knn_index()
+        self._last: tuple[np.ndarray, tuple] | None = None
+
+    def _match(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # The evaluation that ends one run is the association that starts the next: kept, not searched twice.
+        if self._last is not None and np.array_equal(self._last[0], T):
+            return self._last[1]
+        # kNN then the gate: Open3D's tensor hybrid search gathers the whole radius first (46 ms at 20k points).
+        q = se3.apply(T, self.p)
+        idx, d2 = self.index.knn_search(o3d.core.Tensor(q), 1)
+        idx, d2 = idx.numpy()[:, 0], d2.numpy()[:, 0]
+        match = (q, d2 <= self.max_dist**2, idx)
+        self._last = (T.copy(), match)
+        return match
+
+    def _evaluate(self, T: np.ndarray) -> _Result:
+        q, ok, idx = self._match(T)
+        if not ok.any():
+            return _Result(T, 0.0, 0.0)
+        d = q[ok] - self.y[idx[ok]]
+        return _Result(T, float(ok.mean()), float(np.sqrt(np.mean(np.einsum("ij,ij->i", d, d)))))
+
+    def _whitening(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        a = 1.0 - _GICP_EPS
+        c = np.einsum("ij,ij->i", u, v)
+        W = np.broadcast_to(np.eye(3) / np.sqrt(2.0), (len(u), 3, 3)).copy()
+        for sign in (1.0, -1.0):
+            e = u + sign * v
+            norm2 = np.einsum("ij,ij->i", e, e)
+            lam = 2.0 - a * (1.0 + sign * c)
+            # A vanishing u +- v has eigenvalue 2 (the same as the isotropic part): it adds nothing.
+            coef = np.where(norm2 > 1e-12, (1.0 / np.sqrt(lam) - 1.0 / np.sqrt(2.0)) / np.maximum(norm2, 1e-12), 0.0)
+            W += coef[:, None, None] * e[:, :, None] * e[:, None, :]
+        return W
+
+    def run(self, T: np.ndarray, iterations: int, kernel_k: float) -> _Result:
+        """`iterations` GICP iterations from T, with Tukey weights of scale kernel_k (Open3D's TukeyLoss)."""
+        T = np.asarray(T, dtype=np.float64).copy()
+        for _ in range(iterations):
+            q, ok, idx = self._match(T)
+            if ok.sum() < 6:
+                return self._evaluate(T)
+            q, y = q[ok], self.y[idx[ok]]
+            W = self._whitening(self.n_t[idx[ok]], self.n_s[ok] @ T[:3, :3].T)
+            r = np.matmul(W, (q - y)[:, :, None])[:, :, 0]  # (m, 3) whitened residuals
+            J = np.empty((len(q), 3, 6))
+            J[:, :, :3] = -np.matmul(W, _skew(q))
+            J[:, :, 3:] = W
+            e = np.abs(r) / kernel_k
+            w = np.where(e <= 1.0, (1.0 - e**2) ** 2, 0.0)
+            Jf, wf, rf = J.reshape(-1, 6), w.reshape(-1), r.reshape(-1)
+            JTJ = Jf.T @ (Jf * wf[:, None])
+            JTr = Jf.T @ (wf * rf)
+            x = np.linalg.solve(JTJ + 1e-12 * np.eye(6), -JTr)
+            T = _vector6_to_T(x) @ T
+        return self._evaluate(T)
+
+
+def _skew(q: np.ndarray) -> np.ndarray:
+    S = np.zeros((len(q), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
+    return S
+
+
+def _vector6_to_T(x: np.ndarray) -> np.ndarray:
+    """Open3D's TransformVector6dToMatrix4d: R = Rz(x2) Ry(x1) Rx(x0), then the translation x3..5."""
+    cx, cy, cz = np.cos(x[:3])
+    sx, sy, sz = np.sin(x[:3])
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return se3.make_T(Rz @ Ry @ Rx, x[3:])
 
 
 def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig | None = None) -> StageResult:
@@ -182,9 +287,14 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                 fn = reg.registration_icp
             # Relative criteria of zero: every chunk runs its full count, so iterations are exact.
             criteria = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=config.chunk)
+            numpy_gicp = gicp and raw_final and config.final_gicp_backend == "numpy" and config.kernel == "tukey"
+            plane_gicp = _PlaneGICP(src, tgt, max_dist) if numpy_gicp else None
             n_iter, level_converged = 0, False
             while n_iter < config.max_iterations:
-                result = fn(src, tgt, max_dist, T, estimation, criteria)
+                if plane_gicp is not None:
+                    result = plane_gicp.run(T, config.chunk, scale)
+                else:
+                    result = fn(src, tgt, max_dist, T, estimation, criteria)
                 n_iter += config.chunk
                 if not np.all(np.isfinite(result.transformation)):
                     raise FloatingPointError(f"non-finite transform at level {level}")

@@ -69,3 +69,16 @@ def test_bad_input_names_it():
         multiscale_icp(good, np.full((100, 3), np.nan), np.eye(4))
     with pytest.raises(ValueError, match="init_T_target_source"):
         multiscale_icp(good, good, np.ones((4, 4)))
+
+
+def test_the_numpy_final_gicp_is_open3ds_iteration():
+    # The final level's GICP in numpy (closed-form plane whitening) must be Open3D's algorithm, only quicker.
+    p = _pair("bracket", noise_mm=0.05)
+    runs = {
+        b: multiscale_icp(p.source, p.target, np.eye(4), ICPConfig(final_gicp_backend=b)) for b in ("open3d", "numpy")
+    }
+    a, b = runs["open3d"], runs["numpy"]
+    assert a.iterations == b.iterations
+    assert metrics.gt_point_rmse_mm(p.clean_source, a.T_target_source, b.T_target_source) < 1e-5
+    assert abs(a.fitness - b.fitness) < 1e-9 and abs(a.rmse_mm - b.rmse_mm) < 1e-6
+    assert metrics.gt_point_rmse_mm(p.clean_source, b.T_target_source, p.T_target_source) < 0.05
