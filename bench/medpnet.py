@@ -329,13 +329,14 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
 def _accuracy_setting(ablation: dict) -> dict:
     """The fusion with polish_trigger_mm = ACCURACY_POLISH_TRIGGER_MM on the same channels: ablation, accuracy, cost."""
     rows = [a["accuracy_setting"] for r in ablation.values() for a in r]
+    # Fusion seconds over the default's on the same pair: what the setting adds to each pair end to end.
+    added = [a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows]
     out = {
         "polish_trigger_mm": ACCURACY_POLISH_TRIGGER_MM,
         "fused_ge_better_fraction": float(np.mean([a["fused_ge_better"] for a in rows])),
         "polished_fraction": float(np.mean([a["polished"] for a in rows])),
-        # Fusion seconds over the default's on the same pair: what the setting adds to each pair end to end.
-        "added_seconds_mean": float(np.mean([a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows])),
-        "added_seconds_median": float(np.median([a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows])),
+        "added_seconds_mean": float(np.mean(added)),
+        "added_seconds_median": float(np.median(added)),
     }
     for cond, r in ablation.items():
         mm = np.array([a["accuracy_setting"]["fused_mm"] for a in r])

@@ -195,7 +195,7 @@ class _PlaneGICP:
             W = self._whitening(self.n_t[idx[ok]], self.n_s[ok] @ T[:3, :3].T)
             r = np.matmul(W, (q - y)[:, :, None])[:, :, 0]  # (m, 3) whitened residuals
             J = np.empty((len(q), 3, 6))
-            J[:, :, :3] = -np.matmul(W, _skew(q))
+            J[:, :, :3] = -np.matmul(W, se3.hat(q))
             J[:, :, 3:] = W
             e = np.abs(r) / kernel_k
             w = np.where(e <= 1.0, (1.0 - e**2) ** 2, 0.0)
@@ -207,21 +207,10 @@ class _PlaneGICP:
         return self._evaluate(T)
 
 
-def _skew(q: np.ndarray) -> np.ndarray:
-    S = np.zeros((len(q), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
-    return S
-
-
 def _vector6_to_T(x: np.ndarray) -> np.ndarray:
     """Open3D's TransformVector6dToMatrix4d: R = Rz(x2) Ry(x1) Rx(x0), then the translation x3..5."""
-    cx, cy, cz = np.cos(x[:3])
-    sx, sy, sz = np.sin(x[:3])
-    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return se3.make_T(Rz @ Ry @ Rx, x[3:])
+    deg = np.degrees(x[:3])
+    return se3.make_T(se3.rot_z(deg[2]) @ se3.rot_y(deg[1]) @ se3.rot_x(deg[0]), x[3:])
 
 
 def multiscale_icp(source, target, init_T_target_source=None, config: ICPConfig | None = None) -> StageResult:

@@ -42,8 +42,12 @@ def apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def hat(w: np.ndarray) -> np.ndarray:
-    """Skew-symmetric matrix of a 3-vector."""
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    """Skew-symmetric matrix of a 3-vector (or (..., 3, 3) of a (..., 3) array): hat(w) @ v = w x v."""
+    w = np.asarray(w, dtype=np.float64)
+    S = np.zeros((*w.shape[:-1], 3, 3))
+    S[..., 0, 1], S[..., 0, 2], S[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    S[..., 1, 0], S[..., 2, 0], S[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return S
 
 
 def exp_so3(omega: np.ndarray) -> np.ndarray:
