@@ -139,7 +139,8 @@ class _PlaneGICP:
     W = (C_target + R C_source R^T)^(-1/2), robust weights per whitened component, one Gauss-Newton step, the
     result evaluated at the new pose. Open3D takes W by a 3 x 3 matrix square root per point (33 ms an iteration
     at 20k points); with two plane covariances M = 2 I - (1 - eps)(u u^T + v v^T) has the eigenvectors
-    (u +- v) / |u +- v| (eigenvalues 2 - (1 - eps)(1 +- u.v)) and u x v (2), so W is closed-form (~12 ms).
+    (u +- v) / |u +- v| (eigenvalues 2 - (1 - eps)(1 +- u.v)) and u x v (2), so W is closed-form (~6 ms; 27 ms
+    the whole iteration).
     """
 
     def __init__(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_dist: float):
