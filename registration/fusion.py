@@ -21,14 +21,13 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 import torch
 from pydantic import Field
 
 from registration import metrics, se3
 from registration.config import Config
 from registration.icp import polish_point_to_plane
-from registration.preprocess import point_spacing_mm, robust_extent_mm
+from registration.preprocess import knn_index, nearest, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -514,8 +513,7 @@ class ResidualSurface:
             target = target[rng.choice(len(target), config.max_target_points, replace=False)]
         self.points = target
         self.k = min(config.normal_k, len(target))
-        self.index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
-        self.index.knn_index()
+        self.index = knn_index(target)
         self._normals = np.full((len(target), 3), np.nan)
         self._centroids = np.full((len(target), 3), np.nan)
         self._plane_normals = np.full((len(target), 3), np.nan)
@@ -529,8 +527,7 @@ class ResidualSurface:
         self.tangent_weight = config.tangent_weight if self.plane_k > 1 else 0.0
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        idx, d2 = self.index.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
-        return idx.numpy(), d2.numpy()
+        return nearest(self.index, q, k)
 
     def normals(self, idx: np.ndarray) -> np.ndarray:
         """Normals (PCA of k neighbours) of target points idx, computed once each."""

@@ -21,6 +21,8 @@ from registration import se3
 from registration.config import Config
 from registration.preprocess import (
     Prepared,
+    knn_index,
+    nearest,
     prepare,
     pyramid_voxels,
     random_subset,
@@ -149,8 +151,7 @@ class _PlaneGICP:
         self.y = np.asarray(target.points, dtype=np.float64)
         self.n_t = np.asarray(target.normals, dtype=np.float64)
         self.max_dist = max_dist
-        self.index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.y))
-        self.index.knn_index()
+        self.index = knn_index(self.y)
         self._last: tuple[np.ndarray, tuple] | None = None
 
     def _match(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,9 +160,8 @@ class _PlaneGICP:
             return self._last[1]
         # kNN then the gate: Open3D's tensor hybrid search gathers the whole radius first (46 ms at 20k points).
         q = se3.apply(T, self.p)
-        idx, d2 = self.index.knn_search(o3d.core.Tensor(q), 1)
-        idx, d2 = idx.numpy()[:, 0], d2.numpy()[:, 0]
-        match = (q, d2 <= self.max_dist**2, idx)
+        idx, d2 = nearest(self.index, q)
+        match = (q, d2[:, 0] <= self.max_dist**2, idx[:, 0])
         self._last = (T.copy(), match)
         return match
 
@@ -383,8 +383,7 @@ def polish_point_to_plane(
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     if target_index is None:
-        target_index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(target))
-        target_index.knn_index()
+        target_index = knn_index(target)
     if target_normals is None:
         cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(target))
         cloud.estimate_normals(max_nn=normals_max_nn, radius=normal_spacings * spacing_mm)
@@ -397,8 +396,8 @@ def polish_point_to_plane(
     for gate in gates_spacings:
         for _ in range(max_associations):
             q = se3.apply(T, source)
-            idx, d2 = target_index.knn_search(o3d.core.Tensor(q), 1)
-            idx, d2 = idx.numpy()[:, 0], d2.numpy()[:, 0]
+            idx, d2 = nearest(target_index, q)
+            idx, d2 = idx[:, 0], d2[:, 0]
             keep = (d2 <= (gate * spacing_mm) ** 2) & usable[idx]
             if keep.sum() < 6:
                 return T

@@ -21,7 +21,7 @@ from registration.config import Config
 from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model, residual_surface
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
-from registration.preprocess import Prepared, as_points, prepare
+from registration.preprocess import Prepared, as_points, knn_index, nearest, prepare
 from registration.results import RegistrationResult, StageResult
 
 
@@ -82,12 +82,10 @@ def load_models(config: PipelineConfig | None = None) -> Models:
 def point_spacing_mm(points: np.ndarray, n_probe: int = 2000, seed: int = 0) -> float:
     """Median nearest-neighbour distance (mm), estimated on a sample of the points."""
     points = np.asarray(points, dtype=np.float64)
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
-    nns.knn_index()
     rng = np.random.default_rng(seed)
     probe = points[rng.choice(len(points), min(n_probe, len(points)), replace=False)]
-    _, d2 = nns.knn_search(o3d.core.Tensor(probe), 2)
-    return float(np.median(np.sqrt(d2.numpy()[:, 1])))
+    _, d2 = nearest(knn_index(points), probe, 2)
+    return float(np.median(np.sqrt(d2[:, 1])))
 
 
 def sample_mesh(

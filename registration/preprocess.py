@@ -47,6 +47,19 @@ def to_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 
+def knn_index(points: np.ndarray) -> o3d.core.nns.NearestNeighborSearch:
+    """Open3D's tensor kNN index of points (mm): one build, any number of `nearest` queries."""
+    index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
+    index.knn_index()
+    return index
+
+
+def nearest(index: o3d.core.nns.NearestNeighborSearch, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, squared distances), each (len(q), k): the k nearest indexed points of each query."""
+    idx, d2 = index.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
+    return idx.numpy(), d2.numpy()
+
+
 def robust_extent_mm(points: np.ndarray) -> float:
     """Bounding-box diagonal over the 1st-99th percentiles, so a few stray returns do not inflate it."""
     sample = points[:: max(1, len(points) // 20000)]
