@@ -107,10 +107,10 @@ def robot_prior(pair, k: int, rotation_deg: float = 2.0, translation_mm: float =
     return se3.make_T(R, rng.normal(0.0, translation_mm, 3)) @ pair.T_target_source
 
 
-def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list) -> dict:
+def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, flags: list | None = None) -> dict:
     T_gt = [p.T_target_source for p in pairs]
     rot = [metrics.rotation_error_deg(a, b) for a, b in zip(T_est, T_gt, strict=True)]
-    return {
+    row = {
         "method": method,
         "condition": condition,
         **metrics.euler_table_metrics(T_est, T_gt),
@@ -118,6 +118,34 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list) -
         "pairs": len(pairs),
         "median_rot_err_deg": float(np.median(rot)),
         "within_10deg": float(np.mean(np.array(rot) < 10.0)),
+    }
+    if flags is not None:
+        row.update(_failure_analysis(rot, pairs, T_est, flags))
+    return row
+
+
+def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
+    """How the coarse stage's misses (>= 10 deg) look: flagged ambiguous, and whether the truth fitted better.
+
+    `failures_truth_fits_no_better`: the stage's pose scores at least as well as the truth (fine fitness within
+    0.01): the geometry cannot tell them apart there (a near-symmetric part), only a prior can.
+    """
+    from registration.coarse.stage import fine_score
+
+    misses = []
+    for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
+        if err < 10.0:
+            continue
+        fit_est, _ = fine_score(pair.source, pair.target, T)
+        fit_gt, _ = fine_score(pair.source, pair.target, pair.T_target_source)
+        misses.append({"pair": k, "family": pair.family, "rot_err_deg": float(err), "flagged": bool(flag),
+                       "fine_fitness": fit_est, "truth_fine_fitness": fit_gt})  # fmt: skip
+    return {
+        "flagged_ambiguous": float(np.mean([bool(f) for f in flags])),
+        "failures": len(misses),
+        "failures_flagged": sum(m["flagged"] for m in misses),
+        "failures_truth_fits_no_better": sum(m["truth_fine_fitness"] <= m["fine_fitness"] + 0.01 for m in misses),
+        "failures_detail": misses,
     }
 
 
@@ -134,7 +162,7 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
     """One row per method: the networks on every pair, the slower global methods on the first n_slow."""
     rows = []
     for method in methods:
-        Ts, secs = [], []
+        Ts, secs, flags = [], [], []
         subset = pairs if method in NETWORKS else pairs[:n_slow]
         for p in subset:
             if method in models:
@@ -151,16 +179,18 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
                 pr = robot_prior(p, len(Ts))
                 r, s = _timed(lambda p=p, m=m, pr=pr: coarse_stage(p.source, p.target, PipelineConfig(), m, pr))
                 T = r.T_target_source
+                flags.append(r.extra.get("ambiguous"))
             else:  # coarse_stage
                 r, s = _timed(
                     lambda p=p: coarse_align(p.source, p.target, CoarseConfig(), model=models["efficient_dcp"])
                 )
                 T = r.T_target_source
+                flags.append(r.extra.get("ambiguous"))
             Ts.append(T)
             secs.append(s)
             if progress:
                 progress(1)
-        rows.append(_row(method, condition, Ts, subset, secs))
+        rows.append(_row(method, condition, Ts, subset, secs, flags if method.startswith("coarse_stage") else None))
     return rows
 
 
@@ -176,7 +206,8 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     models["efficient_dcp_2pass"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2"]
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
-    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 80, 6000)
+    # 160 SO(3) pairs: one miss is 0.6 %, so the 99.5 % target is at least resolvable to a miss or two.
+    n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 160, 6000)
     n_so3 = so3_pairs or n_so3
 
     rows = table_rows(
@@ -229,6 +260,12 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "coarse_stage_within_10deg_uniform_so3": get("coarse_stage", "uniform_so3", "within_10deg"),
         "coarse_stage_prior_within_10deg_uniform_so3": get("coarse_stage_prior", "uniform_so3", "within_10deg"),
         "coarse_stage_within_10deg_table1": get("coarse_stage", "table1", "within_10deg"),
+        "coarse_stage_failures_uniform_so3": get("coarse_stage", "uniform_so3", "failures"),
+        "coarse_stage_failures_flagged_uniform_so3": get("coarse_stage", "uniform_so3", "failures_flagged"),
+        "coarse_stage_failures_truth_fits_no_better_uniform_so3": get(
+            "coarse_stage", "uniform_so3", "failures_truth_fits_no_better"
+        ),
+        "coarse_stage_flagged_ambiguous_uniform_so3": get("coarse_stage", "uniform_so3", "flagged_ambiguous"),
     }
     result = {
         "rows": rows,

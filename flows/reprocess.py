@@ -296,6 +296,7 @@ def summarise(window: tuple[date, date], refs, skipped, outcomes, wall_s: float)
         "pair_seconds": col("seconds"),
         "wall_seconds": wall_s,
         "previews": {k: m["preview_path"] for k, m in done.items() if m.get("preview_path")},
+        "needs_review": {k: m["coarse_ambiguous"] for k, m in done.items() if m.get("coarse_ambiguous")},
     }
 
 
@@ -322,6 +323,10 @@ def summary_markdown(s: dict) -> str:
         # file:// links: the artifact is read on the machine (or share) that holds the archive.
         lines += ["", "## Previews", ""]
         lines += [f"- [{k}](file://{v})" for k, v in sorted(s["previews"].items())]
+    if s.get("needs_review"):
+        # Done, but the coarse pose was not unique: a wrong symmetric pose is a plausible answer there.
+        lines += ["", "## Registered, to review (ambiguous coarse pose)", "", "| pair | why |", "| --- | --- |"]
+        lines += [f"| {k} | {str(v).replace('|', '/')[:300]} |" for k, v in sorted(s["needs_review"].items())]
     if s["failures"]:
         lines += ["", "## Failed pairs", "", "| pair | error |", "| --- | --- |"]
         lines += [f"| {k} | {str(v).replace('|', '/')[:300]} |" for k, v in sorted(s["failures"].items())]

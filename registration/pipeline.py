@@ -131,6 +131,7 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     coarse.T_target_source = T_prior
     coarse.fitness, coarse.rmse_mm = float(prior["fitness"]), float(prior["rmse_mm"])
     coarse.extra["chosen"] = "prior"
+    coarse.extra["ambiguous"] = None  # the robot pose settles what the geometry could not
     coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, {why})"
 
 

@@ -189,6 +189,10 @@ def pair_metrics(pair: PairData, result: RegistrationResult) -> dict:
         "seconds": float(result.seconds),
         "stage_seconds": {k: float(s.seconds) for k, s in result.stages.items()},
     }
+    coarse = result.stages.get("coarse")
+    if coarse is not None and coarse.extra.get("ambiguous"):
+        # Registered, but another pose fitted nearly as well (a near-symmetric part without a prior): to review.
+        out["coarse_ambiguous"] = coarse.extra["ambiguous"]
     if pair.gt_T_target_source is not None:
         T, gt = result.T_target_source, pair.gt_T_target_source
         out["rotation_error_deg"] = metrics.rotation_error_deg(T, gt)

@@ -33,7 +33,9 @@ def test_a_wrong_network_guess_is_caught_by_the_fallback(big_rotation_pair):
     r = coarse_align(p.source, p.target, CoarseConfig(network_iterations=1), model=_untrained_model())
     names = [h["name"] for h in r.extra["hypotheses"]]
     assert names[:4] == ["network", "identity", "centroid", "ransac"]
-    assert all("+flip_" in n for n in names[4:]) and len(names) == 7  # the leader's principal-axis flips
+    assert names[4:8] == ["pca+1+1", "pca+1-1", "pca-1+1", "pca-1-1"]  # with the fallback: principal frames
+    assert all("+flip_" in n for n in names[8:11])  # the leader's principal-axis flips
+    assert all("+turn_" in n for n in names[11:])  # and turns about a near-round axis, if the target has one
     assert r.extra["chosen"].startswith("ransac"), r.extra["hypotheses"]
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 3.0
     assert r.converged and r.method == "coarse" and se3.is_rigid(r.T_target_source)
@@ -92,3 +94,52 @@ def test_finalists_that_verified_to_one_pose_are_not_rescored():
     flipped = coarse_align(p.source, p.target, cfg.model_copy(update={"symmetry_flips": True, "finalist_margin": 1.0}))
     assert flipped.extra["timings"]["fine_rescore_runs"] >= 2
     assert metrics.rotation_error_deg(flipped.T_target_source, p.T_target_source) < 1.0
+
+
+def test_one_principal_frame_alignment_is_near_the_truth():
+    # Whole-part clouds: the principal frames agree, and one of the 4 axis-sign choices is the rotation.
+    from registration.coarse.stage import _principal_alignments
+
+    p = make_pair(3_500_003, family="bracket", n_points=4000, noise_mm=0.05, rotation="uniform")
+    target = p.clean_target
+    T_gt = se3.make_T(se3.rotation_about_axis([0.3, -1.0, 0.5], 130.0), [40.0, -25.0, 10.0])
+    source = se3.apply(se3.invert(T_gt), target)
+    errors = [metrics.rotation_error_deg(T, T_gt) for _, T in _principal_alignments(source, target)]
+    assert len(errors) == 4 and min(errors) < 1.0, errors
+    assert sorted(errors)[1] > 90.0  # the other three are the sign flips: 180 deg off
+
+
+def test_a_symmetric_part_is_flagged_ambiguous_and_an_asymmetric_one_is_not():
+    # A closed box has three 180 deg symmetries: its flips fit exactly as well as the truth, so the stage must say
+    # the pose is ambiguous rather than hand a coin toss on unflagged.
+    rng = np.random.default_rng(7)
+    half = np.array([60.0, 35.0, 20.0])
+    pts = rng.uniform(-half, half, size=(6000, 3))
+    area = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
+    face = rng.choice(3, size=len(pts), p=area / area.sum())  # even density: the flips fit as well
+    pts[np.arange(len(pts)), face] = half[face] * rng.choice([-1.0, 1.0], size=len(pts))
+    T_gt = se3.make_T(se3.rotation_about_axis([1.0, 2.0, 0.5], 25.0), [5.0, -3.0, 2.0])
+    source = se3.apply(se3.invert(T_gt), pts) + rng.normal(0, 0.05, pts.shape)
+    cfg = CoarseConfig(use_network=False)
+    r = coarse_align(source, pts, cfg)
+    assert r.extra["ambiguous"] and "prior" in r.extra["ambiguous"], r.extra["hypotheses"]
+
+    p = make_pair(3_500_002, family="bracket", n_points=6000, noise_mm=0.05, rotation="fixed", rotation_deg=20.0)
+    clear = coarse_align(p.source, p.target, cfg)
+    assert metrics.rotation_error_deg(clear.T_target_source, p.T_target_source) < 2.0
+    assert clear.extra["ambiguous"] is None, clear.extra["hypotheses"]
+
+
+def test_turns_only_about_a_near_round_axis():
+    from registration.coarse.stage import _round_axis_turns
+
+    rng = np.random.default_rng(3)
+    phi, z = rng.uniform(0, 2 * np.pi, 4000), rng.uniform(-80, 80, 4000)
+    tube = np.c_[30 * np.cos(phi), 30 * np.sin(phi), z] + [10.0, 0.0, 5.0]  # a bore along z
+    turns = _round_axis_turns(tube, 0.8, (90.0,))
+    assert [name for name, _ in turns] == ["turn_major+90"]
+    T = turns[0][1]
+    assert abs(abs(T[2, 2]) - 1.0) < 1e-3 and metrics.rotation_error_deg(T, np.eye(4)) == pytest.approx(90.0, abs=0.1)
+    assert np.allclose(se3.apply(T, np.array([[10.0, 0.0, 5.0]])), [[10.0, 0.0, 5.0]], atol=1.0)  # about the axis
+    box = rng.uniform([-60, -30, -10], [60, 30, 10], size=(4000, 3))
+    assert _round_axis_turns(box, 0.8, (90.0,)) == []

@@ -397,3 +397,28 @@ def test_worker_node_killed_mid_batch_every_pair_done_once(stack, api):
     assert len(archives) == 3 and sorted(r.archive_path for r in rows) == [str(p) for p in archives]
     assert summary["done"] == 3 and summary["failed"] == 0
     print(json.dumps({"killed": killed, "resubmitted": summary.get("resubmitted")}))
+
+
+def test_ambiguous_coarse_poses_are_listed_for_review_in_the_run_summary():
+    # A registered pair whose coarse pose was not unique is done, but the artifact tells the engineer to look.
+    from flows.reprocess import summarise, summary_markdown
+    from registration.results import RegistrationResult, StageResult
+    from tasks.pairs import PairData
+    from tasks.stages import pair_metrics
+
+    why = "ransac+flip_mid fits 0.921 against 0.929 at 180 deg from the chosen pose (near-symmetric part?)"
+    stages = {
+        "coarse": StageResult("coarse", np.eye(4), 0.93, 1.0, True, extra={"ambiguous": why}),
+        "fused": StageResult("fused", np.eye(4), 0.99, 0.01, True),
+    }
+    result = RegistrationResult(np.eye(4), 0.99, 0.01, 1.5, stages)
+    pair = PairData(None, np.zeros((3, 3)), np.zeros((3, 3)), None, None)
+    flagged = pair_metrics(pair, result)
+    assert flagged["coarse_ambiguous"] == why
+    stages["coarse"].extra["ambiguous"] = None
+    assert "coarse_ambiguous" not in pair_metrics(pair, result)
+    outcomes = {"2026-12-01/S1/0-1": ("done", flagged), "2026-12-01/S1/1-2": ("done", pair_metrics(pair, result))}
+    s = summarise((date(2026, 12, 1), date(2026, 12, 1)), list(outcomes), [], outcomes, 3.0)
+    assert s["done"] == 2 and s["needs_review"] == {"2026-12-01/S1/0-1": why}
+    md = summary_markdown(s)
+    assert "to review" in md and "2026-12-01/S1/0-1" in md and "1-2 |" not in md

@@ -152,3 +152,16 @@ def test_pairs_file_problems_are_usage_errors(tmp_path):
     assert r.exit_code == 2 and "pairs.json" in r.stderr
     r = runner.invoke(app, ["register"])
     assert r.exit_code == 2 and "SOURCE and TARGET" in r.stderr
+
+
+def test_the_summary_warns_when_the_coarse_pose_is_ambiguous():
+    from medpnet.commands.register import _summary
+    from registration.results import StageResult
+
+    why = "pca-1-1 fits 0.923 against 0.879 at 180 deg from the chosen pose (near-symmetric part?): pass a prior"
+    stages = {"coarse": StageResult("coarse", np.eye(4), 0.9, 1.0, True, extra={"ambiguous": why}),
+              "fused": StageResult("fused", np.eye(4), 0.99, 0.01, True)}  # fmt: skip
+    text = _summary("a -> b", RegistrationResult(np.eye(4), 0.99, 0.01, 1.2, stages))
+    assert text.splitlines()[-1] == f"  warning: coarse pose ambiguous: {why}"
+    stages["coarse"].extra["ambiguous"] = None
+    assert "warning" not in _summary("a -> b", RegistrationResult(np.eye(4), 0.99, 0.01, 1.2, stages))

@@ -39,7 +39,7 @@ def fine(quick: bool = QUICK, out: Path = OUT):
 def coarse(
     quick: bool = QUICK,
     out: Path = OUT,
-    so3_pairs: int = typer.Option(None, "--so3-pairs", help="Uniform-SO(3) pairs (default 80; 5 with --quick)."),
+    so3_pairs: int = typer.Option(None, "--so3-pairs", help="Uniform-SO(3) pairs (default 160; 5 with --quick)."),
 ):
     """Table 1 and the attention cost: Efficient DCP vs DCP-v2, FPFH+RANSAC and FGR."""
     _run("coarse", quick, out, so3_pairs=so3_pairs)

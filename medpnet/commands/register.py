@@ -85,6 +85,9 @@ def _summary(name: str, result) -> str:
         pol = extra.get("polish", {})
         polish = "kept" if pol.get("kept") else ("not kept" if pol.get("ran") else "not run")
         lines.append(f"  on the target surface: {scores}, fused {fused.rmse_mm:.4f} mm; polish {polish}")
+    coarse = result.stages.get("coarse")
+    if coarse is not None and coarse.extra.get("ambiguous"):
+        lines.append(f"  warning: coarse pose ambiguous: {coarse.extra['ambiguous']}")
     return "\n".join(lines)
 
 

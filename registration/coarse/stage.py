@@ -43,7 +43,15 @@ class CoarseConfig(Config):
     verify_distance_voxels: float = Field(2.0, gt=0, description="inlier distance of the verified fitness (voxels)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
     symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
-    finalist_margin: float = Field(0.03, ge=0, description="hypotheses this close to the top fitness are re-scored")
+    round_axis_ratio: float = Field(0.8, gt=0, le=1, description="two principal spreads this close: a round axis")
+    round_axis_turns_deg: tuple[float, ...] = Field((-120.0, -90.0, -60.0, 60.0, 90.0, 120.0))
+    principal_axes: bool = Field(True, description="with the fallback, also verify the 4 principal-frame alignments")
+    refine_fallback_below: float = Field(
+        0.7, ge=0, le=1, description="best verified fitness below which a second RANSAC runs at half the voxel"
+    )
+    finalist_margin: float = Field(0.06, ge=0, description="hypotheses this close to the top fitness are re-scored")
+    ambiguity_margin: float = Field(0.05, ge=0, description="a distinct finalist this close in fine fitness: ambiguous")
+    ambiguity_deg: float = Field(10.0, gt=0, description="finalists further apart than this are distinct poses")
     fine_factor: float = Field(2.5, ge=1, description="finer re-scoring voxel = verification voxel / this (1 = off)")
 
 
@@ -85,14 +93,84 @@ def _leader(hypotheses: list[dict]) -> dict:
 
 def _principal_flips(target: np.ndarray) -> list[tuple[str, np.ndarray]]:
     """180 deg rotations about the target's three principal axes through its centroid."""
-    pts = np.asarray(target)[:: max(1, len(target) // 20000)]
-    c = pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(np.cov((pts - c).T))
+    c, _, vecs = _principal_frame(target)
     flips = []
     for i, name in enumerate(("minor", "mid", "major")):
         R = se3.rotation_about_axis(vecs[:, i], 180.0)
         flips.append((name, se3.make_T(R, c - R @ c)))
     return flips
+
+
+def fine_score(
+    source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray, config: CoarseConfig | None = None
+) -> tuple[float, float]:
+    """(fitness, rmse_mm) the stage's re-scoring gives one pose: its short ICP, then the finer voxel's.
+
+    For diagnostics: the truth scored this way against the stage's answer says whether the geometry could have told
+    them apart (a symmetric part's wrong pose that fits as well cannot be caught by any score of this kind)."""
+    config = config or CoarseConfig()
+    p = prepare(source, target, None)
+    verify = _Verifier(p, config)
+    T, _, _ = verify(np.asarray(T_target_source, dtype=np.float64))
+    _, fitness, rmse = _Verifier(p, config, voxel=verify.voxel / config.fine_factor)(T)
+    return fitness, rmse
+
+
+def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str | None:
+    """Why the chosen pose is not unique, or None: another finalist, more than `ambiguity_deg` away, re-scored
+    within `ambiguity_margin` of its fine fitness. A near-symmetric part (a pump body, a gearbox housing) can fit
+    a wrong pose as well as the truth or better; no geometric score can choose there, only a prior can."""
+    T_best = se3.from_list(best["T_target_source"])
+    fit = best.get("fine_fitness", best["fitness"])
+    for h in finalists:
+        if h.get("fine_fitness") is None or h["fine_fitness"] < fit - config.ambiguity_margin:
+            continue
+        angle = se3.geodesic_rotation_error_deg(se3.from_list(h["fine_T_target_source"])[:3, :3], T_best[:3, :3])
+        if angle > config.ambiguity_deg:
+            return (
+                f"{h['name']} fits {h['fine_fitness']:.3f} against {fit:.3f} at {angle:.0f} deg from the chosen pose "
+                "(near-symmetric part?): pass a robot-pose prior"
+            )
+    return None
+
+
+def _principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centroid, principal spreads (ascending) and axes (columns) of a cloud, from at most ~20k of its points."""
+    pts = np.asarray(points)[:: max(1, len(points) // 20000)]
+    c = pts.mean(axis=0)
+    lam, vecs = np.linalg.eigh(np.cov((pts - c).T))
+    return c, lam, vecs
+
+
+def _principal_alignments(source: np.ndarray, target: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The 4 proper rotations taking the source's principal frame onto the target's (axis signs are unknown)."""
+    c_s, _, V_s = _principal_frame(source)
+    c_t, _, V_t = _principal_frame(target)
+    out = []
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        S = np.diag([sx, sy, sx * sy * np.linalg.det(V_s) * np.linalg.det(V_t)])
+        R = V_t @ S @ V_s.T
+        out.append((f"pca{sx:+d}{sy:+d}", se3.make_T(R, c_t - R @ c_s)))
+    return out
+
+
+def _round_axis_turns(
+    target: np.ndarray, roundness: float, angles_deg: tuple[float, ...]
+) -> list[tuple[str, np.ndarray]]:
+    """Turns about the target's near-round principal axis (the other two spreads within `roundness` of each other,
+    as in a pump body's bore or a flange), through its centroid; none when no axis is near-round."""
+    c, lam, vecs = _principal_frame(target)
+    axes = []
+    if lam[0] >= roundness * lam[1]:
+        axes.append(("major", vecs[:, 2]))
+    if lam[1] >= roundness * lam[2]:
+        axes.append(("minor", vecs[:, 0]))
+    turns = []
+    for name, axis in axes:
+        for deg in angles_deg:
+            R = se3.rotation_about_axis(axis, deg)
+            turns.append((f"turn_{name}{deg:+.0f}", se3.make_T(R, c - R @ c)))
+    return turns
 
 
 def coarse_align(
@@ -154,6 +232,18 @@ def coarse_align(
             g = global_register(source, target, config.fallback)
         timings[config.fallback.method] = g.seconds
         add(config.fallback.method, g.T_target_source, raw_fitness=g.fitness)
+        if config.principal_axes:
+            # Cheap and independent of features: on 160 uniform-SO(3) pairs they found the truth on 2 where
+            # RANSAC and the network did not (a bracket, a pump body), and chose wrong on none.
+            for name, T in _principal_alignments(source, target):
+                add(name, T)
+        if max(h["fitness"] for h in hypotheses) < config.refine_fallback_below:
+            # Thin parts at 2500 points can leave FPFH too few distinct features (a bracket: verified 0.48); at
+            # half the voxel RANSAC found it (0.96) with either seed. Rare (3 of 160 pairs): its 0.3 s is rarely paid.
+            v = verify.voxel / 2.0
+            g2 = global_register(p.level("source", v)[0], p.level("target", v)[0], config.fallback, v, downsampled=True)
+            timings[f"{config.fallback.method}_fine"] = g2.seconds
+            add(f"{config.fallback.method}_fine", g2.T_target_source, raw_fitness=g2.fitness)
 
     if config.symmetry_flips:
         # Die castings are often nearly symmetric at the verification voxel: a 180 deg flip about a principal
@@ -162,6 +252,8 @@ def coarse_align(
         T_lead = se3.from_list(lead["T_target_source"])
         for axis_name, F in _principal_flips(target):
             add(f"{lead['name']}+flip_{axis_name}", F @ T_lead)
+        for turn_name, F in _round_axis_turns(target, config.round_axis_ratio, config.round_axis_turns_deg):
+            add(f"{lead['name']}+{turn_name}", F @ T_lead)
     # Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features
     # (holes, bosses, ribs) break the near-symmetries; highest fine fitness wins, ties to the lower residual.
     top = max(h["fitness"] for h in hypotheses)
@@ -192,6 +284,7 @@ def coarse_align(
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
         best = _leader(hypotheses)
+    ambiguous = _ambiguous(best, finalists, config)
     converged = best["fitness"] >= config.min_fitness
     return StageResult(
         method="coarse",
@@ -203,5 +296,11 @@ def coarse_align(
         iterations=[config.verify_iterations, config.verify_iterations],
         message=f"chose {best['name']} (fitness {best['fitness']:.3f})"
         + ("" if converged else f": below min_fitness {config.min_fitness}"),
-        extra={"hypotheses": hypotheses, "chosen": best["name"], "voxel_mm": verify.voxel, "timings": timings},
+        extra={
+            "hypotheses": hypotheses,
+            "chosen": best["name"],
+            "voxel_mm": verify.voxel,
+            "timings": timings,
+            "ambiguous": ambiguous,
+        },  # fmt: skip
     )
