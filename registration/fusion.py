@@ -108,7 +108,8 @@ class FusionConfig(Config):
     # The residual cannot tell channels 0.013-0.034 mm apart: on the 32 table 4 pairs 3 of them picked the worse
     # channel by 4-8 um. 0.01 mm polishes 21 of the 32 and fuses at least as well as the better channel on all 32,
     # at 0.71 s more a polished pair (2.72 s end to end on the bench's 200k pairs, 1.73 s with 0.05): 0.05 keeps the
-    # 2 s budget, 0.01 is the accuracy setting (`bench medpnet` measures both).
+    # 2 s budget, 0.01 is the accuracy setting (`bench medpnet` measures both). In a faster hour of the same VM (the
+    # peer 2.20 s a noisy pair instead of 4.77) 0.01 took 1.75 s: the budget holds for it only on a fast day.
     polish_trigger_mm: float = Field(
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )

@@ -143,3 +143,21 @@ def test_turns_only_about_a_near_round_axis():
     assert np.allclose(se3.apply(T, np.array([[10.0, 0.0, 5.0]])), [[10.0, 0.0, 5.0]], atol=1.0)  # about the axis
     box = rng.uniform([-60, -30, -10], [60, 30, 10], size=(4000, 3))
     assert _round_axis_turns(box, 0.8, (90.0,)) == []
+
+
+def test_a_turn_about_a_bore_is_weakly_constrained_and_a_bracket_is_not():
+    from registration.coarse.stage import _weak_rotation
+    from registration.preprocess import prepare
+
+    rng = np.random.default_rng(5)
+    phi, z = rng.uniform(0, 2 * np.pi, 6000), rng.uniform(-60, 60, 6000)
+    tube = np.c_[25 * np.cos(phi), 25 * np.sin(phi), z]
+    T = se3.make_T(se3.rotation_about_axis([1.0, 0.0, 0.0], 30.0), [3.0, 1.0, -2.0])
+    source = se3.apply(se3.invert(T), tube) + rng.normal(0, 0.05, tube.shape)
+    why = _weak_rotation(prepare(source, tube, None), T, 2.0, CoarseConfig())
+    assert why is not None and "weakly constrained" in why
+    axis = np.array([float(a) for a in why.split("(")[1].split(")")[0].split(",")])
+    assert abs(axis[2]) > 0.99  # the tube's own axis
+
+    p = make_pair(3_500_002, family="bracket", n_points=6000, noise_mm=0.05)
+    assert _weak_rotation(prepare(p.source, p.target, None), p.T_target_source, 2.0, CoarseConfig()) is None

@@ -9,6 +9,7 @@ import time
 from typing import Literal
 
 import numpy as np
+import open3d as o3d
 from pydantic import Field
 
 from registration import se3
@@ -16,7 +17,7 @@ from registration.coarse.fallback import FallbackConfig, global_register, pair_v
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
 from registration.icp import ICPConfig, align_prepared
-from registration.preprocess import Prepared, prepare
+from registration.preprocess import Prepared, knn_index, nearest, prepare
 from registration.results import StageResult
 
 
@@ -52,6 +53,9 @@ class CoarseConfig(Config):
     finalist_margin: float = Field(0.06, ge=0, description="hypotheses this close to the top fitness are re-scored")
     ambiguity_margin: float = Field(0.05, ge=0, description="a distinct finalist this close in fine fitness: ambiguous")
     ambiguity_deg: float = Field(10.0, gt=0, description="finalists further apart than this are distinct poses")
+    weak_rotation_voxels: float = Field(
+        0.9, ge=0, description="ambiguous when an ambiguity_deg turn moves the fit less (RMS, fine voxels); 0 = off"
+    )
     fine_factor: float = Field(2.5, ge=1, description="finer re-scoring voxel = verification voxel / this (1 = off)")
 
 
@@ -132,6 +136,39 @@ def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str |
                 "(near-symmetric part?): pass a robot-pose prior"
             )
     return None
+
+
+def _weak_rotation(p: Prepared, T_target_source: np.ndarray, voxel: float, config: CoarseConfig) -> str | None:
+    """Why the pose's rotation is weakly constrained, or None.
+
+    The point-to-plane fit's Hessian at the pose, translation eliminated (its Schur complement), gives how far the
+    fit moves for a turn about each axis: about a round part's bore a 10 deg turn may move it by less than a voxel
+    (RMS), and the verification cannot tell 15 or 35 deg from the truth there (3 of 8 misses on 160 SO(3) pairs).
+    """
+    src, tgt = p.level("source", voxel)[0], p.level("target", voxel)[0]
+    if len(src) < 10 or len(tgt) < 10:
+        return None
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(tgt)))
+    cloud.estimate_normals(max_nn=20, radius=3.0 * voxel)
+    normals = cloud.point.normals.numpy()
+    q = se3.apply(T_target_source, src)
+    idx, d2 = nearest(knn_index(tgt), q)
+    keep = d2[:, 0] <= (2.0 * voxel) ** 2
+    if keep.sum() < 10:
+        return None
+    q, n = q[keep], normals[idx[keep, 0]]
+    J = np.hstack([np.cross(q - q.mean(axis=0), n), n])
+    H = J.T @ J / len(J)
+    S = H[:3, :3] - H[:3, 3:] @ np.linalg.solve(H[3:, 3:] + 1e-9 * np.eye(3), H[3:, :3])
+    w, V = np.linalg.eigh(S)
+    motion = float(np.sqrt(max(w[0], 0.0)) * np.deg2rad(config.ambiguity_deg))
+    if motion >= config.weak_rotation_voxels * voxel:
+        return None
+    axis = ", ".join(f"{a:+.2f}" for a in V[:, 0])
+    return (
+        f"a {config.ambiguity_deg:.0f} deg turn about ({axis}) moves the fit by {motion:.2f} mm RMS, "
+        f"{motion / voxel:.2f} voxels (near-round part?): the rotation about it is weakly constrained; pass a prior"
+    )
 
 
 def _principal_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -234,7 +271,8 @@ def coarse_align(
         add(config.fallback.method, g.T_target_source, raw_fitness=g.fitness)
         if config.principal_axes:
             # Cheap and independent of features: on 160 uniform-SO(3) pairs they found the truth on 2 where
-            # RANSAC and the network did not (a bracket, a pump body), and chose wrong on none.
+            # RANSAC and the network did not (a bracket, a pump body), and on 1 won with a pump body's pose 15 deg
+            # off that fits as well as the truth.
             for name, T in _principal_alignments(source, target):
                 add(name, T)
         if max(h["fitness"] for h in hypotheses) < config.refine_fallback_below:
@@ -284,7 +322,13 @@ def coarse_align(
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
         best = _leader(hypotheses)
-    ambiguous = _ambiguous(best, finalists, config)
+    ambiguous = None
+    if best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
+        ambiguous = _ambiguous(best, finalists, config)
+        if ambiguous is None and config.weak_rotation_voxels > 0:
+            t = time.perf_counter()
+            ambiguous = _weak_rotation(p, se3.from_list(best["T_target_source"]), fine_voxel, config)
+            timings["weak_rotation"] = time.perf_counter() - t
     converged = best["fitness"] >= config.min_fitness
     return StageResult(
         method="coarse",
