@@ -45,7 +45,11 @@ class CoarseConfig(Config):
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
     symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
     round_axis_ratio: float = Field(0.8, gt=0, le=1, description="two principal spreads this close: a round axis")
-    round_axis_turns_deg: tuple[float, ...] = Field((-120.0, -90.0, -60.0, 60.0, 90.0, 120.0))
+    # Pump bodies carry stubs on quarter azimuths and bolt circles of 6: a quarter or a sixth turn of the leader
+    # about the bore found the truth on 2 of 160 SO(3) pairs (6 more verifications, ~0.1 s at 200k points).
+    round_axis_turns_deg: tuple[float, ...] = Field(
+        (-120.0, -90.0, -60.0, 60.0, 90.0, 120.0), description="turns of the leader about a near-round axis"
+    )
     principal_axes: bool = Field(True, description="with the fallback, also verify the 4 principal-frame alignments")
     refine_fallback_below: float = Field(
         0.7, ge=0, le=1, description="best verified fitness below which a second RANSAC runs at half the voxel"
@@ -346,5 +350,5 @@ def coarse_align(
             "voxel_mm": verify.voxel,
             "timings": timings,
             "ambiguous": ambiguous,
-        },  # fmt: skip
+        },
     )
