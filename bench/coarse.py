@@ -26,6 +26,7 @@ from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
 from registration.coarse.model import load_coarse_model, shipped_weights_path
+from registration.coarse.stage import fine_score
 from registration.coarse.train import SPLIT_SEEDS
 
 TEST_SEED = SPLIT_SEEDS["test"]
@@ -130,8 +131,6 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
     `failures_truth_fits_no_better`: the stage's pose scores at least as well as the truth (fine fitness within
     0.01): the geometry cannot tell them apart there (a near-symmetric part), only a prior can.
     """
-    from registration.coarse.stage import fine_score
-
     misses = []
     for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
         if err < 10.0:
