@@ -21,6 +21,7 @@ from registration import se3
 from registration.config import Config
 from registration.preprocess import (
     Prepared,
+    estimate_normals,
     knn_index,
     nearest,
     prepare,
@@ -385,9 +386,7 @@ def polish_point_to_plane(
     if target_index is None:
         target_index = knn_index(target)
     if target_normals is None:
-        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(target))
-        cloud.estimate_normals(max_nn=normals_max_nn, radius=normal_spacings * spacing_mm)
-        normals = cloud.point.normals.numpy().astype(np.float64, copy=False)
+        normals = estimate_normals(target, normal_spacings * spacing_mm, normals_max_nn)
     else:
         normals = np.asarray(target_normals, dtype=np.float64)
     # A point with too few neighbours for a plane has no usable normal: it takes no part.

@@ -60,6 +60,14 @@ def nearest(index: o3d.core.nns.NearestNeighborSearch, q: np.ndarray, k: int = 1
     return idx.numpy(), d2.numpy()
 
 
+def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.ndarray:
+    """(N, 3) normals by Open3D's tensor PCA of up to max_nn neighbours within radius_mm; a point with too few
+    neighbours for a plane may get a non-unit or non-finite vector, so callers check what they use."""
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
+    cloud.estimate_normals(max_nn=max_nn, radius=radius_mm)
+    return cloud.point.normals.numpy().astype(np.float64, copy=False)
+
+
 def robust_extent_mm(points: np.ndarray) -> float:
     """Bounding-box diagonal over the 1st-99th percentiles, so a few stray returns do not inflate it."""
     sample = points[:: max(1, len(points) // 20000)]

@@ -9,7 +9,6 @@ import time
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
 from pydantic import Field
 
 from registration import se3
@@ -17,7 +16,7 @@ from registration.coarse.fallback import FallbackConfig, global_register, pair_v
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
 from registration.icp import ICPConfig, align_prepared
-from registration.preprocess import Prepared, knn_index, nearest, prepare
+from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare
 from registration.results import StageResult
 
 
@@ -152,12 +151,11 @@ def _weak_rotation(p: Prepared, T_target_source: np.ndarray, voxel: float, confi
     src, tgt = p.level("source", voxel)[0], p.level("target", voxel)[0]
     if len(src) < 10 or len(tgt) < 10:
         return None
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(tgt)))
-    cloud.estimate_normals(max_nn=20, radius=3.0 * voxel)
-    normals = cloud.point.normals.numpy()
+    normals = estimate_normals(tgt, 3.0 * voxel, 20)
     q = se3.apply(T_target_source, src)
     idx, d2 = nearest(knn_index(tgt), q)
-    keep = d2[:, 0] <= (2.0 * voxel) ** 2
+    # A target point with too few neighbours for a plane has no usable normal: it takes no part.
+    keep = (d2[:, 0] <= (2.0 * voxel) ** 2) & np.isfinite(normals[idx[:, 0]]).all(axis=1)
     if keep.sum() < 10:
         return None
     q, n = q[keep], normals[idx[keep, 0]]
