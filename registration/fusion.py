@@ -137,8 +137,25 @@ class FusionConfig(Config):
     # guard against a polish gone wrong, not a ranking of micrometres: on the 21 table 4 pairs the polish runs on,
     # polished / fused scores were 0.997-1.004 whatever the polish gained, and 1.012 on a cover it took from 0.0146
     # to 0.0045 mm GT (0.5 % rejected that one); a polish in a wrong basin scores worse by far more than 2 %.
+    # 5 %, not 2 %: on a noisy flat cover the polish took the fused pose from 0.387 to 0.022 mm GT and scored 2.3 %
+    # worse (the check prefers the slid pose); no other pair of 64 changed.
     polish_tolerance: float = Field(
-        0.02, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
+        0.05, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
+    )
+    # The referee, where the channels disagree by more than referee_trigger_mm but not enough to polish: the
+    # residual ranks candidates a few um apart by how well they fit the residual's own bias (GICP minimises much
+    # the same residual, so it wins ties it should lose), while a point-to-plane minimum over a sample of the source
+    # against the whole target is an estimate of its own, noisy (~2 um) but unbiased by either channel. The
+    # candidate (ICP, NDT or the filter's pick) nearest to it is kept. On 64 table 4 pairs: 55 -> 59 fused at least
+    # as well as the better channel, +0.1-0.15 s a refereed pair at 200k points. Below 5 um apart the referee's own
+    # noise decides (a bracket 1 um apart went to the worse channel).
+    referee: bool = Field(True, description="pick among the channels and the filter's pick by a point-to-plane referee")
+    referee_trigger_mm: float = Field(
+        0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
+    )
+    referee_points: int = Field(50_000, ge=1000, description="source points of the referee's point-to-plane minimum")
+    referee_tolerance: float = Field(
+        0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
     )
 
 
@@ -782,6 +799,50 @@ def epsilon_filter(
 # ------------------------------------------------------------------------------------------ fusion
 
 
+def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_channels: int) -> list[float]:
+    """The polish's gates (target spacings, coarse to fine): the first at polish_gate_disagreements x the channels'
+    disagreement, within polish_gates_spacings."""
+    gates = list(config.polish_gates_spacings)
+    if n_channels == 2 and len(gates) > 1 and config.polish_gate_disagreements > 0:
+        first = min(gates[0], config.polish_gate_disagreements * disagreement / spacing)
+        gates = [first, *gates[1:]] if first > gates[-1] else gates[-1:]
+    return gates
+
+
+def _referee(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement):
+    """(T, info): the candidate (the filter's pick, ICP, NDT) nearest to a point-to-plane minimum over a sample of
+    the source, where the channels disagree by more than referee_trigger_mm and the polish will not run."""
+    polishes = config.polish == "always" or (config.polish == "auto" and disagreement > config.polish_trigger_mm)
+    if (
+        not config.referee
+        or len(channels) < 2
+        or disagreement <= config.referee_trigger_mm
+        or (polishes and len(target) >= config.polish_min_points)
+        or len(target) < config.polish_min_points
+    ):
+        return T, {"ran": False}
+    t0 = time.perf_counter()
+    index = surface.index if len(surface.points) == len(target) else None
+    spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
+    sample = sample_points(source, config.referee_points, config.seed + 1)
+    # One association at the finest gate, touched normals only: the start is within the disagreement (< 0.05 mm).
+    T_ref = polish_point_to_plane(
+        sample, target, T, spacing, gates_spacings=tuple(config.polish_gates_spacings[-1:]), max_associations=2,
+        target_index=index, normals="touched",
+    )  # fmt: skip
+    candidates = {"filter": T, **channels}
+    distances = {k: metrics.gt_point_rmse_mm(check, C, T_ref) for k, C in candidates.items()}
+    pick = min(distances, key=distances.get)
+    info = {"ran": True, "picked": pick, "distances_mm": distances, "seconds": 0.0}
+    if pick != "filter":
+        scores, _ = surface.common_scores(check, {"filter": T, pick: candidates[pick]})
+        info["scores_mm"] = scores
+        if scores[pick] > scores["filter"] * (1.0 + config.referee_tolerance):
+            info["picked"] = pick = "filter"  # the guard: a referee gone wrong fits worse by far more
+    info["seconds"] = time.perf_counter() - t0
+    return candidates[pick], info
+
+
 def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config):
     """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
 
@@ -799,10 +860,7 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
     spacing = point_spacing_mm(np.asarray(target), extent)
-    gates = list(config.polish_gates_spacings)
-    if len(channels) == 2 and len(gates) > 1 and config.polish_gate_disagreements > 0:
-        first = min(gates[0], config.polish_gate_disagreements * disagreement / spacing)
-        gates = [first, *gates[1:]] if first > gates[-1] else gates[-1:]
+    gates = _refine_gates(disagreement, spacing, config, len(channels))
     # The surface's kNN index is the whole target's unless the target was past max_target_points.
     index = surface.index if len(surface.points) == len(target) else None
     T_pol = polish_point_to_plane(
@@ -866,6 +924,9 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
+    extent = robust_extent_mm(np.asarray(target))
+    disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
+    T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement)
     T, polish_info = _polish(source, target, T, valid, surface, check, config)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
@@ -874,7 +935,10 @@ def fuse_transforms(
     )
     # The weight actually applied: where on the ICP-NDT geodesic the filter's pick lies.
     picked = info.get("picked")
-    if on_geodesic is None:
+    if referee_info.get("picked") in ("icp", "ndt"):
+        picked = f"{referee_info['picked']} (referee)"
+        final_alpha = 0.0 if referee_info["picked"] == "icp" else 1.0
+    elif on_geodesic is None:
         final_alpha = alpha
     elif picked == "epsilon":
         final_alpha = info["alpha"] if info.get("alpha") is not None else on_geodesic.get(info.get("start"), alpha)
@@ -903,6 +967,7 @@ def fuse_transforms(
             "trunc_mm": surface.trunc_mm,
             "model_version": model.version if model is not None else ("equal-weights" if not config.use_model else ""),
             "filter": info,
+            "referee": referee_info,
             "polish": polish_info,
         },
     )

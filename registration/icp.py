@@ -24,6 +24,7 @@ from registration.preprocess import (
     estimate_normals,
     knn_index,
     nearest,
+    normals_at,
     prepare,
     pyramid_voxels,
     random_subset,
@@ -364,6 +365,7 @@ def polish_point_to_plane(
     gauss_newton_steps: int = 2,
     target_index: o3d.core.nns.NearestNeighborSearch | None = None,
     target_normals: np.ndarray | None = None,
+    normals: Literal["all", "touched"] = "all",
 ) -> np.ndarray:
     """Full-resolution point-to-plane ICP from an already close pose: every point, 20-neighbour normals, gates of a
     point spacing or so. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
@@ -379,28 +381,40 @@ def polish_point_to_plane(
     2.5 spacings instead of 30 within 3 cost 0.1 s less at 200k points for the same accuracy; 10 neighbours doubled the
     noisy GT error (a point's own noise tilts a small neighbourhood's plane towards it).
     `target_index` is a prebuilt kNN index of `target` (the fusion's residual surface has one); `target_normals`
-    replaces the normal estimate.
+    replaces the normal estimate; `normals="touched"` estimates them (the same neighbourhoods) only for the target
+    points a correspondence uses, as they first are: cheaper when a source sample touches a small part of the target.
     """
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     if target_index is None:
         target_index = knn_index(target)
-    if target_normals is None:
-        normals = estimate_normals(target, normal_spacings * spacing_mm, normals_max_nn)
+    radius = normal_spacings * spacing_mm
+    if target_normals is not None:
+        normal = np.asarray(target_normals, dtype=np.float64)
+    elif normals == "all":
+        normal = estimate_normals(target, radius, normals_max_nn)
     else:
-        normals = np.asarray(target_normals, dtype=np.float64)
-    # A point with too few neighbours for a plane has no usable normal: it takes no part.
-    usable = np.isfinite(normals).all(axis=1) & (np.einsum("ij,ij->i", normals, normals) > 0.5)
+        normal = np.full((len(target), 3), np.nan)
+    # Lazy: which target points have their normal yet (None: all have).
+    known = None if target_normals is not None or normals == "all" else np.zeros(len(target), dtype=bool)
     T = np.asarray(T_target_source, dtype=np.float64).copy()
     for gate in gates_spacings:
         for _ in range(max_associations):
             q = se3.apply(T, source)
             idx, d2 = nearest(target_index, q)
             idx, d2 = idx[:, 0], d2[:, 0]
-            keep = (d2 <= (gate * spacing_mm) ** 2) & usable[idx]
+            near = d2 <= (gate * spacing_mm) ** 2
+            if known is not None:
+                need = np.unique(idx[near & ~known[idx]])
+                if len(need):
+                    normal[need] = normals_at(target_index, target, need, radius, normals_max_nn)
+                    known[need] = True
+            # A point with too few neighbours for a plane has no usable normal: it takes no part.
+            n_idx = normal[idx]
+            keep = near & np.isfinite(n_idx).all(axis=1) & (np.einsum("ij,ij->i", n_idx, n_idx) > 0.5)
             if keep.sum() < 6:
                 return T
-            p, y, n = source[keep], target[idx[keep]], normals[idx[keep]]
+            p, y, n = source[keep], target[idx[keep]], n_idx[keep]
             T_new = _point_to_plane_fixed(p, y, n, T, gauss_newton_steps)
             moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_new, p) - q[keep]) ** 2, axis=1))))
             T = T_new

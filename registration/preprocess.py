@@ -68,6 +68,45 @@ def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.nd
     return cloud.point.normals.numpy().astype(np.float64, copy=False)
 
 
+def normals_at(
+    index: o3d.core.nns.NearestNeighborSearch, points: np.ndarray, idx: np.ndarray, radius_mm: float, max_nn: int
+) -> np.ndarray:
+    """(len(idx), 3) normals of points[idx] from up to max_nn indexed neighbours within radius_mm: the neighbourhood
+    `estimate_normals` takes, for only the points asked (a 50k-point sample of a source touches ~20 % of a 200k
+    target: 0.08 s instead of 0.3 s for all). Fewer than 3 neighbours: NaN."""
+    neighbours, d2 = nearest(index, points[idx], max_nn)
+    valid = d2 <= radius_mm**2
+    count = valid.sum(axis=1)
+    w = valid.astype(np.float64)
+    coords = [points[:, a][neighbours] for a in range(3)]
+    dev = [x - ((w * x).sum(axis=1) / np.maximum(count, 1))[:, None] for x in coords]
+    wdev = [w * d for d in dev]
+    c = [(wdev[a] * dev[b]).sum(axis=1) for a, b in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
+    normals = _smallest_eigenvector(*c)
+    normals[count < 3] = np.nan
+    return normals
+
+
+@np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore")
+def _smallest_eigenvector(a, b, c, d, e, f) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each symmetric [[a, d, e], [d, b, f], [e, f, c]], in closed
+    form (the trigonometric eigenvalue, then the longest cross product of two rows of C - lambda I): 3x faster than
+    numpy's batched eigh on 3 x 3 matrices. NaN where undefined (all three rows parallel)."""
+    q = (a + b + c) / 3.0
+    aa, bb, cc = a - q, b - q, c - q
+    p = np.sqrt(np.maximum((aa * aa + bb * bb + cc * cc + 2.0 * (d * d + e * e + f * f)) / 6.0, 1e-300))
+    det = aa * (bb * cc - f * f) - d * (d * cc - f * e) + e * (d * f - bb * e)
+    phi = np.arccos(np.clip(det / (2.0 * p**3), -1.0, 1.0)) / 3.0
+    lam = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    rows = (np.stack([a - lam, d, e], 1), np.stack([d, b - lam, f], 1), np.stack([e, f, c - lam], 1))
+    cands = np.stack([np.cross(rows[0], rows[1]), np.cross(rows[0], rows[2]), np.cross(rows[1], rows[2])])
+    norm2 = np.einsum("cij,cij->ci", cands, cands)
+    best = np.argmax(norm2, axis=0)
+    pick = np.arange(len(a))
+    n = np.sqrt(norm2[best, pick])
+    return cands[best, pick] / np.where(n > 0, n, np.nan)[:, None]
+
+
 def robust_extent_mm(points: np.ndarray) -> float:
     """Bounding-box diagonal over the 1st-99th percentiles, so a few stray returns do not inflate it."""
     sample = points[:: max(1, len(points) // 20000)]

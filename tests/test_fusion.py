@@ -15,6 +15,7 @@ from registration.fusion import (
     FusionConfig,
     FusionTriple,
     ResidualSurface,
+    _referee,
     evaluate_fusion,
     fuse_transforms,
     fusion_features,
@@ -26,7 +27,7 @@ from registration.fusion import (
     triple_pair_settings,
 )
 from registration.icp import polish_point_to_plane
-from registration.preprocess import point_spacing_mm
+from registration.preprocess import estimate_normals, knn_index, normals_at, point_spacing_mm
 from registration.results import StageResult
 
 
@@ -315,3 +316,48 @@ def test_the_polish_on_a_prebuilt_index_is_the_same_polish(views):
     shared = polish_point_to_plane(source, target, T0, spacing, target_index=index)
     np.testing.assert_allclose(own, shared, atol=1e-12)
     assert metrics.gt_point_rmse_mm(source, shared, T_gt) < 0.01 < metrics.gt_point_rmse_mm(source, T0, T_gt)
+
+
+def test_normals_at_are_open3ds_normals_for_the_points_asked(views):
+    _, target, _ = views
+    target = np.vstack([target, [[1e4, 1e4, 1e4]]])  # an isolated point: no plane
+    spacing = point_spacing_mm(target)
+    idx = np.append(np.arange(0, len(target) - 1, 7), len(target) - 1)
+    ours = normals_at(knn_index(target), target, idx, 2.5 * spacing, 20)
+    theirs = estimate_normals(target, 2.5 * spacing, 20)[idx]
+    both = np.isfinite(ours).all(axis=1)
+    assert both.mean() > 0.99 and not both[-1]
+    np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", ours[both], theirs[both])), 1.0, atol=1e-9)
+
+
+def test_the_polish_on_touched_normals_is_the_same_polish(views):
+    source, target, T_gt = views
+    T0 = se3.make_T(se3.rot_z(0.02), [0.1, 0.05, 0.0]) @ T_gt
+    spacing = point_spacing_mm(target)
+    every = polish_point_to_plane(source, target, T0, spacing)
+    touched = polish_point_to_plane(source, target, T0, spacing, normals="touched")
+    np.testing.assert_allclose(touched, every, atol=1e-9)
+
+
+def test_the_referee_keeps_the_channel_nearest_the_point_to_plane_minimum(views):
+    source, target, T_gt = views
+    config = FusionConfig(use_model=False, polish_min_points=1000)
+    # ICP slid 20 um along the box, NDT 2 um off: apart by more than the referee's trigger, less than the polish's.
+    icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
+    ndt = _stage("ndt", se3.make_T(None, [0.0, 0.002, 0.0]) @ T_gt)
+    fused = fuse_transforms(source, target, icp, ndt, config)
+    ref = fused.extra["referee"]
+    assert ref["ran"] and not fused.extra["polish"]["ran"]
+    assert config.referee_trigger_mm < fused.extra["polish"]["disagreement_mm"] <= config.polish_trigger_mm
+    err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("icp", icp), ("ndt", ndt))}
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) <= min(err.values()) + 1e-3
+    # Handed the worse channel as the filter's pick, the referee moves to the better one.
+    surface = residual_surface(target, config)
+    check = sample_points(source, config.n_check_points, config.seed)
+    channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
+    T, info = _referee(source, target, icp.T_target_source, channels, surface, check, config, 0.02)
+    assert info["picked"] == "ndt" and info["distances_mm"]["ndt"] < info["distances_mm"]["icp"]
+    np.testing.assert_array_equal(T, ndt.T_target_source)
+    # Channels closer than the trigger, or far enough apart to polish: no referee.
+    for disagreement in (0.5 * config.referee_trigger_mm, 2.0 * config.polish_trigger_mm):
+        assert _referee(source, target, T, channels, surface, check, config, disagreement)[1] == {"ran": False}
