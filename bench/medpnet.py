@@ -118,6 +118,22 @@ def _summarise(rows: list[dict]) -> dict:
         "seconds_mean": float(np.mean(secs)),
         "seconds_median": float(np.median(secs)),
         "seconds_max": float(np.max(secs)),
+        **_flag_stats(rows, rot, gt_f, ok),
+    }
+
+
+def _flag_stats(rows: list[dict], rot: np.ndarray, gt: np.ndarray, ok: np.ndarray) -> dict:
+    """For a method that flags ambiguous poses (MEDPNet's coarse stage): which pairs it flagged, how many of its
+    failures it flagged, and the RMSE over the pairs it did not flag (what reaches a user unreviewed)."""
+    if not rows or "flagged" not in rows[0]:
+        return {}
+    flagged = np.array([bool(r["flagged"]) for r in rows])
+    clear = ~flagged
+    return {
+        "flagged_pairs": [int(i) for i in np.flatnonzero(flagged)],
+        "failed_flagged": int((~ok & flagged).sum()),
+        "rotation_rmse_unflagged_deg": float(np.sqrt(np.mean(rot[clear] ** 2))) if clear.any() else None,
+        "gt_point_rmse_unflagged_mm": float(np.sqrt(np.mean(gt[clear] ** 2))) if clear.any() else None,
     }
 
 
@@ -184,7 +200,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     from registration.fusion import fuse_transforms
     from registration.pipeline import PipelineConfig, load_models, register
 
-    n_pairs = n_pairs or (3 if quick else 16)
+    n_pairs = n_pairs or (3 if quick else 32)
     # The full run uses scanner-like density: at 20k points a 500 mm part has ~5 mm spacing, and near-symmetric
     # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
     n_points = n_points or (8000 if quick else 200_000)
@@ -206,7 +222,11 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         for i, pair in enumerate(pairs):
             src, tgt = pair.source, pair.target
             res, s = _timed(lambda: register(src, tgt, config, models))  # noqa: B023
-            rows["medpnet"].append({**_errors(pair, res.T_target_source), "seconds": s, "error": res.error})
+            # The coarse stage's ambiguity flag: what a user sees as "to review" (a symmetric part, no prior).
+            flagged = bool(res.stages["coarse"].extra.get("ambiguous"))
+            rows["medpnet"].append(
+                {**_errors(pair, res.T_target_source), "seconds": s, "error": res.error, "flagged": flagged}
+            )
             e = {k: _errors(pair, res.stages[k].T_target_source)["gt_rmse_mm"] for k in ("icp", "ndt", "fused")}
             better = min(e["icp"], e["ndt"])
             acc, acc_s = _timed(

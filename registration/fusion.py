@@ -142,6 +142,11 @@ class FusionConfig(Config):
     polish_tolerance: float = Field(
         0.05, ge=0, description="the polish is kept unless it scores worse than the fused pose by more than this"
     )
+    # On a clean scan the residual is ~0.01 mm, so 5 % of it is half a micrometre: a clean cover's polish from 0.656
+    # to 0.057 mm GT scored 0.0163 against 0.0118 mm (the check prefers the slid pose; the truth scores 0.0122).
+    polish_tolerance_spacings: float = Field(
+        0.03, ge=0, description="... plus this many target point spacings (the allowance that matters on clean scans)"
+    )
     # The referee, where the channels disagree by more than referee_trigger_mm but not enough to polish: the
     # residual ranks candidates a few um apart by how well they fit the residual's own bias (GICP minimises much
     # the same residual, so it wins ties it should lose), while a point-to-plane minimum over a sample of the source
@@ -870,7 +875,8 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.
     moved = metrics.gt_point_rmse_mm(check, T_pol, T) if se3.is_rigid(T_pol, 1e-4) else float("inf")
-    kept = bool(np.isfinite(moved) and scores["polished"] <= scores["fused"] * (1.0 + config.polish_tolerance))
+    limit = scores["fused"] * (1.0 + config.polish_tolerance) + config.polish_tolerance_spacings * surface.spacing_mm
+    kept = bool(np.isfinite(moved) and scores["polished"] <= limit)
     info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,
             "gates_spacings": gates, "seconds": time.perf_counter() - t0}  # fmt: skip
     return (T_pol if kept else T), info

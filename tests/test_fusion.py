@@ -210,7 +210,9 @@ def test_auto_polish_runs_only_when_the_channels_disagree_and_never_scores_worse
     fused = fuse_transforms(source, target, icp, ndt, config)
     pol = fused.extra["polish"]
     assert pol["ran"] and pol["disagreement_mm"] > config.polish_trigger_mm
-    assert pol["kept"] == (pol["scores_mm"]["polished"] <= pol["scores_mm"]["fused"] * (1 + config.polish_tolerance))
+    allowance = config.polish_tolerance_spacings * residual_surface(target, config).spacing_mm
+    limit = pol["scores_mm"]["fused"] * (1 + config.polish_tolerance) + allowance
+    assert pol["kept"] == (pol["scores_mm"]["polished"] <= limit)
     never = fuse_transforms(source, target, icp, ndt, config.model_copy(update={"polish": "never"}))
     err = {k: metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for k, s in (("p", fused), ("n", never))}
     assert err["p"] <= err["n"] + 1e-9  # dense clean views: the polish only moves towards the truth here
@@ -257,7 +259,9 @@ def test_the_polish_is_kept_within_its_tolerance_and_only_then(views):
     rng = np.random.default_rng(5)
     icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.2, 0.4)), _stage("ndt", _perturb(T_gt, rng, 0.2, 0.4))
     base = FusionConfig(use_model=False, polish="always", polish_min_points=1000)
-    strict = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_tolerance": 0.0}))
+    strict = fuse_transforms(
+        source, target, icp, ndt, base.model_copy(update={"polish_tolerance": 0.0, "polish_tolerance_spacings": 0.0})
+    )
     loose = fuse_transforms(source, target, icp, ndt, base.model_copy(update={"polish_tolerance": 10.0}))
     sp, lp = strict.extra["polish"], loose.extra["polish"]
     assert lp["kept"] and lp["moved_mm"] > 0
