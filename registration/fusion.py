@@ -105,11 +105,10 @@ class FusionConfig(Config):
     polish: Literal["auto", "always", "never"] = Field(
         "auto", description="auto: only when the channels disagree by more than polish_trigger_mm"
     )
-    # The residual cannot tell channels 0.013-0.034 mm apart: on the 32 table 4 pairs 3 of them picked the worse
-    # channel by 4-8 um. 0.01 mm polishes 21 of the 32 and fuses at least as well as the better channel on all 32,
-    # at 0.71 s more a polished pair (2.72 s end to end on the bench's 200k pairs, 1.73 s with 0.05): 0.05 keeps the
-    # 2 s budget, 0.01 is the accuracy setting (`bench medpnet` measures both). In a faster hour of the same VM (the
-    # peer 2.20 s a noisy pair instead of 4.77) 0.01 took 1.75 s: the budget holds for it only on a fast day.
+    # 0.05 by default. 0.01 (the accuracy setting, `bench medpnet` measures both) polishes 40 of 64 table 4 pairs for
+    # +0.23 s a pair (2.02 s end to end on the bench's 200k pairs against 1.23 s) and fused at least as well as the
+    # better channel on 60 of 64 against 59: not enough gain for the 2 s budget (on another seed set, 24 of 32 against
+    # 26: the full-resolution minimum is not nearer the truth than the better channel often enough).
     polish_trigger_mm: float = Field(
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )
@@ -151,9 +150,9 @@ class FusionConfig(Config):
     # residual ranks candidates a few um apart by how well they fit the residual's own bias (GICP minimises much
     # the same residual, so it wins ties it should lose), while a point-to-plane minimum over a sample of the source
     # against the whole target is an estimate of its own, noisy (~2 um) but unbiased by either channel. The
-    # candidate (ICP, NDT or the filter's pick) nearest to it is kept. On 64 table 4 pairs: 55 -> 59 fused at least
-    # as well as the better channel, +0.1-0.15 s a refereed pair at 200k points. Below 5 um apart the referee's own
-    # noise decides (a bracket 1 um apart went to the worse channel).
+    # candidate (ICP, NDT or the filter's pick) nearest to it is kept. On 96 table 4 pairs (3 seed sets): 78 -> 87
+    # fused at least as well as the better channel (the set held out: 23 -> 27 of 32), +0.1-0.2 s a refereed pair.
+    # Below 5 um apart the referee's own noise decides (a bracket 1 um apart went to the worse channel).
     referee: bool = Field(True, description="pick among the channels and the filter's pick by a point-to-plane referee")
     referee_trigger_mm: float = Field(
         0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
