@@ -847,23 +847,20 @@ def _referee(source, target, T: np.ndarray, channels: dict, surface: ResidualSur
     return candidates[pick], info
 
 
-def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config):
+def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement):
     """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
 
     "Scores lower" within polish_tolerance: the polish is the better estimate, the check only guards against a bad one.
     """
     if config.polish == "never":
         return T, {"ran": False}
-    extent = robust_extent_mm(np.asarray(target))
-    # With one channel left there is nothing to disagree with: auto keeps that channel as it is.
-    disagreement = se3.max_motion_mm(channels["icp"], channels["ndt"], extent) if len(channels) == 2 else 0.0
     if config.polish == "auto" and (disagreement <= config.polish_trigger_mm or len(target) < config.polish_min_points):
         return T, {"ran": False, "disagreement_mm": disagreement}
     fitness = surface.inlier_stats(se3.apply(T, check))[1]
     if config.polish == "auto" and fitness < config.polish_min_fitness:
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
-    spacing = point_spacing_mm(np.asarray(target), extent)
+    spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
     gates = _refine_gates(disagreement, spacing, config, len(channels))
     # The surface's kNN index is the whole target's unless the target was past max_target_points.
     index = surface.index if len(surface.points) == len(target) else None
@@ -929,10 +926,11 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
+    # How far apart the channels are decides the referee and the polish; one channel left: nothing to disagree with.
     extent = robust_extent_mm(np.asarray(target))
     disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
     T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement)
-    T, polish_info = _polish(source, target, T, valid, surface, check, config)
+    T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(
