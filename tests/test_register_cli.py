@@ -56,7 +56,7 @@ def test_register_one_pair_writes_the_contract_json(pair_files, tmp_path):
     assert metrics.rotation_error_deg(T, pairs[0].T_target_source) < 0.1
     assert "fitness" in r.output and "weights icp" in r.output
     # One measure for both channels next to their own: the fusion's residual on the target surface.
-    assert "on the target surface: icp " in r.output and "polish " in r.output
+    assert "on the target surface: icp " in r.output and "referee " in r.output and "polish " in r.output
     RegistrationResult.from_json(data)
     back = read_result_archive(archive)  # the MCAP holds the same result and every stage's transform
     np.testing.assert_allclose(back.result.T_target_source, T)

@@ -84,7 +84,11 @@ def _summary(name: str, result) -> str:
         scores = ", ".join(f"{k} {v:.4f}" for k, v in extra["channel_scores_mm"].items())
         pol = extra.get("polish", {})
         polish = "kept" if pol.get("kept") else ("not kept" if pol.get("ran") else "not run")
-        lines.append(f"  on the target surface: {scores}, fused {fused.rmse_mm:.4f} mm; polish {polish}")
+        ref = extra.get("referee", {})
+        referee = f"picked {ref['picked']}" if ref.get("ran") else "not run"
+        lines.append(
+            f"  on the target surface: {scores}, fused {fused.rmse_mm:.4f} mm; referee {referee}; polish {polish}"
+        )
     coarse = result.stages.get("coarse")
     if coarse is not None and coarse.extra.get("ambiguous"):
         lines.append(f"  warning: coarse pose ambiguous: {coarse.extra['ambiguous']}")
