@@ -27,7 +27,7 @@ from pydantic import Field
 from registration import metrics, se3
 from registration.config import Config
 from registration.icp import polish_point_to_plane
-from registration.preprocess import knn_index, nearest, point_spacing_mm, robust_extent_mm
+from registration.preprocess import knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -556,11 +556,7 @@ class ResidualSurface:
         missing = np.unique(idx[np.isnan(self._normals[idx, 0])])
         if len(missing):
             nb, _ = self._knn(self.points[missing], self.k)
-            P = self.points[nb]  # (m, k, 3)
-            P = P - P.mean(axis=1, keepdims=True)
-            C = np.einsum("mki,mkj->mij", P, P)
-            _, vecs = np.linalg.eigh(C)
-            self._normals[missing] = vecs[:, :, 0]
+            self._normals[missing] = pca_planes(self.points, nb)[1]
         return self._normals[idx]
 
     def planes(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -568,11 +564,7 @@ class ResidualSurface:
         missing = np.unique(idx[np.isnan(self._centroids[idx, 0])])
         if len(missing):
             nb, _ = self._knn(self.points[missing], self.plane_k)
-            P = self.points[nb]
-            c = P.mean(axis=1)
-            P = P - c[:, None, :]
-            _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
-            self._centroids[missing], self._plane_normals[missing] = c, vecs[:, :, 0]
+            self._centroids[missing], self._plane_normals[missing] = pca_planes(self.points, nb)
         return self._centroids[idx], self._plane_normals[idx]
 
     def residuals(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -595,11 +587,7 @@ class ResidualSurface:
             i = idx[:, 0]
             y, n = self.points[i], self.normals(i)
         else:
-            P = self.points[idx]  # (m, k, 3)
-            y = P.mean(axis=1)
-            P = P - y[:, None, :]
-            _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
-            n = vecs[:, :, 0]
+            y, n = pca_planes(self.points, idx)
         r = np.einsum("ij,ij->i", q - y, n)
         return r, d, y, n
 

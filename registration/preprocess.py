@@ -75,23 +75,30 @@ def normals_at(
     `estimate_normals` takes, for only the points asked (a 50k-point sample of a source touches ~20 % of a 200k
     target: 0.08 s instead of 0.3 s for all). Fewer than 3 neighbours: NaN."""
     neighbours, d2 = nearest(index, points[idx], max_nn)
-    valid = d2 <= radius_mm**2
-    count = valid.sum(axis=1)
-    w = valid.astype(np.float64)
+    return pca_planes(points, neighbours, d2 <= radius_mm**2)[1]
+
+
+def pca_planes(points: np.ndarray, neighbours: np.ndarray, valid: np.ndarray | None = None):
+    """(centroids, normals), each (m, 3): the least-squares plane of each neighbourhood (m, k indices into points),
+    `valid` (m, k) leaving neighbours out; fewer than 3 left: a NaN normal."""
+    w = np.ones(neighbours.shape) if valid is None else valid.astype(np.float64)
+    count = w.sum(axis=1)
     coords = [points[:, a][neighbours] for a in range(3)]
-    dev = [x - ((w * x).sum(axis=1) / np.maximum(count, 1))[:, None] for x in coords]
+    centroid = np.stack([(w * x).sum(axis=1) / np.maximum(count, 1.0) for x in coords], axis=1)
+    dev = [x - centroid[:, a : a + 1] for a, x in enumerate(coords)]
     wdev = [w * d for d in dev]
     c = [(wdev[a] * dev[b]).sum(axis=1) for a, b in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
     normals = _smallest_eigenvector(*c)
     normals[count < 3] = np.nan
-    return normals
+    return centroid, normals
 
 
 @np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore")
 def _smallest_eigenvector(a, b, c, d, e, f) -> np.ndarray:
     """Unit eigenvector of the smallest eigenvalue of each symmetric [[a, d, e], [d, b, f], [e, f, c]], in closed
     form (the trigonometric eigenvalue, then the longest cross product of two rows of C - lambda I): 3x faster than
-    numpy's batched eigh on 3 x 3 matrices. NaN where undefined (all three rows parallel)."""
+    numpy's batched eigh on 3 x 3 matrices. Where C - lambda I has rank 1 or 0 (a line of points, one point
+    repeated) any normal of the degenerate space will do: numpy's eigh picks one, as it did before."""
     q = (a + b + c) / 3.0
     aa, bb, cc = a - q, b - q, c - q
     p = np.sqrt(np.maximum((aa * aa + bb * bb + cc * cc + 2.0 * (d * d + e * e + f * f)) / 6.0, 1e-300))
@@ -104,7 +111,12 @@ def _smallest_eigenvector(a, b, c, d, e, f) -> np.ndarray:
     best = np.argmax(norm2, axis=0)
     pick = np.arange(len(a))
     n = np.sqrt(norm2[best, pick])
-    return cands[best, pick] / np.where(n > 0, n, np.nan)[:, None]
+    out = cands[best, pick] / np.where(n > 1e-12 * np.maximum(p, 1e-300) ** 2, n, np.nan)[:, None]
+    bad = ~np.isfinite(out).all(axis=1)
+    if bad.any():
+        C = np.stack([np.stack([a, d, e], 1), np.stack([d, b, f], 1), np.stack([e, f, c], 1)], 1)[bad]
+        out[bad] = np.linalg.eigh(np.nan_to_num(C))[1][:, :, 0]
+    return out
 
 
 def robust_extent_mm(points: np.ndarray) -> float:
