@@ -157,6 +157,7 @@ class FusionConfig(Config):
     referee_trigger_mm: float = Field(
         0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
     )
+    # Every source point (1_000_000): 87 -> 90 of the 96 pairs at 3x the referee's cost (0.65 s against 0.22 s).
     referee_points: int = Field(50_000, ge=1000, description="source points of the referee's point-to-plane minimum")
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
