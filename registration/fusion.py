@@ -802,7 +802,9 @@ def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_c
     return gates
 
 
-def _referee(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement):
+def _referee(
+    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent
+):
     """(T, info): the candidate (the filter's pick, ICP, NDT) nearest to a point-to-plane minimum over a sample of
     the source, where the channels disagree by more than referee_trigger_mm and the polish will not run."""
     polishes = config.polish == "always" or (config.polish == "auto" and disagreement > config.polish_trigger_mm)
@@ -816,7 +818,7 @@ def _referee(source, target, T: np.ndarray, channels: dict, surface: ResidualSur
         return T, {"ran": False}
     t0 = time.perf_counter()
     index = surface.index if len(surface.points) == len(target) else None
-    spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
+    spacing = point_spacing_mm(np.asarray(target), extent)
     sample = sample_points(source, config.referee_points, config.seed + 1)
     # One association at the finest gate, touched normals only: the start is within the disagreement (< 0.05 mm).
     T_ref = polish_point_to_plane(
@@ -836,7 +838,9 @@ def _referee(source, target, T: np.ndarray, channels: dict, surface: ResidualSur
     return candidates[pick], info
 
 
-def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement):
+def _polish(
+    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent
+):
     """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
 
     "Scores lower" within polish_tolerance: the polish is the better estimate, the check only guards against a bad one.
@@ -849,7 +853,7 @@ def _polish(source, target, T: np.ndarray, channels: dict, surface: ResidualSurf
     if config.polish == "auto" and fitness < config.polish_min_fitness:
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
-    spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
+    spacing = point_spacing_mm(np.asarray(target), extent)
     gates = _refine_gates(disagreement, spacing, config, len(channels))
     # The surface's kNN index is the whole target's unless the target was past max_target_points.
     index = surface.index if len(surface.points) == len(target) else None
@@ -915,11 +919,12 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
-    # How far apart the channels are decides the referee and the polish; one channel left: nothing to disagree with.
+    # How far apart the channels are decides the referee and the polish (one channel left: nothing to disagree with);
+    # the target's extent also gives both their point spacing.
     extent = robust_extent_mm(np.asarray(target))
     disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
-    T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement)
-    T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement)
+    T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement, extent)
+    T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement, extent)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(

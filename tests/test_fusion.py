@@ -27,7 +27,7 @@ from registration.fusion import (
     triple_pair_settings,
 )
 from registration.icp import polish_point_to_plane
-from registration.preprocess import estimate_normals, knn_index, normals_at, point_spacing_mm
+from registration.preprocess import estimate_normals, knn_index, normals_at, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
 
@@ -359,9 +359,10 @@ def test_the_referee_keeps_the_channel_nearest_the_point_to_plane_minimum(views)
     surface = residual_surface(target, config)
     check = sample_points(source, config.n_check_points, config.seed)
     channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
-    T, info = _referee(source, target, icp.T_target_source, channels, surface, check, config, 0.02)
+    extent = robust_extent_mm(target)
+    T, info = _referee(source, target, icp.T_target_source, channels, surface, check, config, 0.02, extent)
     assert info["picked"] == "ndt" and info["distances_mm"]["ndt"] < info["distances_mm"]["icp"]
     np.testing.assert_array_equal(T, ndt.T_target_source)
     # Channels closer than the trigger, or far enough apart to polish: no referee.
     for disagreement in (0.5 * config.referee_trigger_mm, 2.0 * config.polish_trigger_mm):
-        assert _referee(source, target, T, channels, surface, check, config, disagreement)[1] == {"ran": False}
+        assert _referee(source, target, T, channels, surface, check, config, disagreement, extent)[1] == {"ran": False}
