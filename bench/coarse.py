@@ -128,8 +128,9 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, f
 def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
     """How the coarse stage's misses (>= 10 deg) look: flagged ambiguous, and whether the truth fitted better.
 
-    `failures_truth_fits_no_better`: the stage's pose scores at least as well as the truth (fine fitness within
-    0.01): the geometry cannot tell them apart there (a near-symmetric part), only a prior can.
+    `failures_truth_fits_no_better`: the stage's pose scores at least as well as the truth (dense fitness, the
+    stage's ranking score, within 0.01): the geometry cannot tell them apart there (a near-symmetric part), only a
+    prior can.
     """
     misses = []
     for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
@@ -138,12 +139,12 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
         fit_est, _ = fine_score(pair.source, pair.target, T)
         fit_gt, _ = fine_score(pair.source, pair.target, pair.T_target_source)
         misses.append({"pair": k, "family": pair.family, "rot_err_deg": float(err), "flagged": bool(flag),
-                       "fine_fitness": fit_est, "truth_fine_fitness": fit_gt})  # fmt: skip
+                       "dense_fitness": fit_est, "truth_dense_fitness": fit_gt})  # fmt: skip
     return {
         "flagged_ambiguous": float(np.mean([bool(f) for f in flags])),
         "failures": len(misses),
         "failures_flagged": sum(m["flagged"] for m in misses),
-        "failures_truth_fits_no_better": sum(m["truth_fine_fitness"] <= m["fine_fitness"] + 0.01 for m in misses),
+        "failures_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
         "failures_detail": misses,
     }
 

@@ -91,7 +91,10 @@ def collect_channels(futures: tuple[Future, Future], init_T_target_source) -> tu
 
 def _prepared(source, target, init_T_target_source, prepared: Prepared | None) -> Prepared:
     if prepared is not None:
-        return prepared.with_init(init_T_target_source)
+        # A verification voxel belongs to the guess it verified: another guess starts unverified.
+        init = np.asarray(init_T_target_source, dtype=np.float64)
+        same = init.shape == (4, 4) and np.allclose(init, prepared.init_T_target_source, rtol=0.0, atol=1e-9)
+        return prepared.with_init(init_T_target_source, prepared.init_voxel_mm if same else None)
     return prepare(source, target, init_T_target_source)
 
 

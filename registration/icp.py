@@ -48,6 +48,15 @@ class ICPConfig(Config):
     coarse_point_to_point: int = Field(1, ge=0, description="the coarsest levels run point-to-point (wider basin)")
     voxels_mm: list[float] | None = Field(None, description="explicit pyramid, coarse to fine; None = automatic")
     coarse_fraction: float = Field(0.04, gt=0, description="coarsest voxel / target bounding-box diagonal")
+    # Off by default. From a start the coarse stage verified at voxel v, a first level at 0.04 of the diagonal
+    # (1.5-4 v, gate 6 voxels, point-to-point) walked a manifold from 0.5 mm to a quarter turn 75 mm off and a bracket
+    # from 0.09 to 7 mm; starting at v / 2 with the finer levels' gate and estimator the channel alone landed within
+    # 0.05 mm on 83 of 96 table 4 pairs (82), within 1 mm on 88 (85), in 0.69 s (0.84). But NDT and the fusion
+    # already rescued every one of those pairs, and a 5000-point scan against its CAD model, started 2.2 deg off,
+    # stayed there from v / 2, v or 2 v and the fusion kept it: the wide first level is the safer default.
+    verified_start_voxels: float = Field(
+        0.0, ge=0, description="with a verified start (Prepared.init_voxel_mm), the first voxel / that voxel; 0 = off"
+    )
     fine_spacings: float = Field(5.0, gt=0, description="finest pyramid voxel in units of the target point spacing")
     final_level: bool = Field(True, description="finish on random subsets of the raw clouds (no voxel bias)")
     final_source_points: int = Field(20_000, ge=0, description="raw source points at the final level (0 = all)")
@@ -234,7 +243,11 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
         # Levels finer than twice the final subset's spacing cost the most and add nothing the final level lacks.
         sub = subset_spacing_mm(p.spacing_mm, len(p.target), config.final_target_points)
         fine = max(fine, 2.0 * sub / p.spacing_mm)
-    voxels = config.voxels_mm or pyramid_voxels(p.extent_mm, p.spacing_mm, config.coarse_fraction, fine)
+    coarse_fraction = config.coarse_fraction
+    verified = config.voxels_mm is None and p.init_voxel_mm is not None and config.verified_start_voxels > 0
+    if verified:
+        coarse_fraction = min(coarse_fraction, config.verified_start_voxels * p.init_voxel_mm / p.extent_mm)
+    voxels = config.voxels_mm or pyramid_voxels(p.extent_mm, p.spacing_mm, coarse_fraction, fine)
     p.build(voxels)
     if config.final_level:
         voxels = [*voxels, 0.0]  # placeholder: the final level's spacing is set by its subset
@@ -248,13 +261,15 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
         for level, voxel in enumerate(voxels):
             t_level = time.perf_counter()
             final = level == len(voxels) - 1
-            point_to_point = level < config.coarse_point_to_point and not final
+            # A verified start is in the basin already: no wide point-to-point level to walk it out.
+            point_to_point = level < config.coarse_point_to_point and not final and not verified
             gicp = not point_to_point and (
                 config.method == "gicp" or (final and config.final_level and config.final_method == "gicp")
             )
             src, tgt, voxel = _level_clouds(p, voxel, final and config.final_level, config, prev_rmse, gicp)
             tol = (config.final_tolerance if final else config.tolerance) * voxel
-            factor = config.coarse_correspondence_factor if level == 0 else config.correspondence_factor
+            wide = level == 0 and not verified
+            factor = config.coarse_correspondence_factor if wide else config.correspondence_factor
             raw_final = final and config.final_level
             if raw_final and config.final_correspondence_factor is not None:
                 factor = config.final_correspondence_factor
@@ -348,6 +363,7 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
             "spacing_mm": p.spacing_mm,
             "stray_removed": list(p.stray_removed),
             "method": config.method,
+            "verified_start": verified,
         },
     )
 

@@ -184,6 +184,8 @@ def register(
     prepared = prepare(source, target, None)
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared)
     surface = None
+    # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
+    prepared = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
     if config.parallel:
         futures = submit_channels(source, target, coarse.T_target_source, config.icp, config.ndt, prepared)
         # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, ~0.1 s

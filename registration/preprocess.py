@@ -186,6 +186,9 @@ class Prepared:
     extent_mm: float  # target bounding-box diagonal (robust)
     spacing_mm: float  # target mean point spacing
     stray_removed: tuple[int, int] = (0, 0)  # (source, target) points dropped as stray returns
+    # The voxel at which init_T_target_source was verified (the coarse stage's), None if unverified: the fine
+    # pyramids need not start coarser than that.
+    init_voxel_mm: float | None = None
     _levels: dict = field(default_factory=dict, repr=False)
     # Open3D clouds per level (normals estimated): not picklable, so dropped when the pair is sent to a worker.
     _clouds: dict = field(default_factory=dict, repr=False)
@@ -193,10 +196,11 @@ class Prepared:
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_clouds": {}}
 
-    def with_init(self, init_T_target_source: np.ndarray) -> Prepared:
-        """The same pair seeded with another initial guess, sharing the level caches (no second preparation)."""
+    def with_init(self, init_T_target_source: np.ndarray, init_voxel_mm: float | None = None) -> Prepared:
+        """The same pair seeded with another initial guess, sharing the level caches (no second preparation);
+        `init_voxel_mm`: the voxel at which that guess was verified, if it was."""
         init = as_transform(init_T_target_source, "init_T_target_source")
-        return dataclasses.replace(self, init_T_target_source=init)
+        return dataclasses.replace(self, init_T_target_source=init, init_voxel_mm=init_voxel_mm)
 
     def cached_clouds(self, key: tuple, make: Callable) -> tuple:
         """make() once per key: level clouds depend on the pair and the level, never on the initial guess."""

@@ -55,6 +55,17 @@ def test_a_prepared_pair_is_reused_and_gives_the_same_answer(pair):
     assert back._clouds == {} and back._levels and np.array_equal(back.init_T_target_source, init)
 
 
+def test_a_verification_voxel_travels_only_with_the_pose_it_verified(pair):
+    init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
+    p = prepare(pair.source, pair.target, None).with_init(init, init_voxel_mm=8.0)
+    cfg = ICPConfig(verified_start_voxels=0.5)
+    same, _ = run_channels(pair.source, pair.target, init, cfg, parallel=False, prepared=p)
+    moved = se3.make_T(None, [1.0, 0.0, 0.0]) @ init
+    other, _ = run_channels(pair.source, pair.target, moved, cfg, parallel=False, prepared=p)
+    assert same.extra["verified_start"] and same.extra["voxels_mm"][0] <= 4.0 + 1e-9
+    assert not other.extra["verified_start"]
+
+
 def test_configs_reach_the_channels(pair):
     icp, ndt = run_channels(
         pair.source,

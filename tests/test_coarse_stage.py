@@ -90,8 +90,13 @@ def test_finalists_that_verified_to_one_pose_are_not_rescored():
                              se3.from_list(hyps["centroid"]["T_target_source"]), 100.0) < 0.05  # fmt: skip
     assert "fine_rescore_runs" not in r.extra["timings"]
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
-    # Two distinct poses near the top fitness are still re-scored at the finer voxel.
-    flipped = coarse_align(p.source, p.target, cfg.model_copy(update={"symmetry_flips": True, "finalist_margin": 1.0}))
+    # Distinct poses near the top fitness are screened by their dense fitness: the flips of a bracket fall there...
+    wide = cfg.model_copy(update={"symmetry_flips": True, "finalist_margin": 1.0})
+    screened = coarse_align(p.source, p.target, wide)
+    assert "dense_screen" in screened.extra["timings"] and "fine_rescore_runs" not in screened.extra["timings"]
+    assert metrics.rotation_error_deg(screened.T_target_source, p.T_target_source) < 1.0
+    # ... and those that pass it are re-scored at the finer voxel.
+    flipped = coarse_align(p.source, p.target, wide.model_copy(update={"dense_screen_margin": 1.0}))
     assert flipped.extra["timings"]["fine_rescore_runs"] >= 2
     assert metrics.rotation_error_deg(flipped.T_target_source, p.T_target_source) < 1.0
 
@@ -114,12 +119,18 @@ def test_a_symmetric_part_is_flagged_ambiguous_and_an_asymmetric_one_is_not():
     # the pose is ambiguous rather than hand a coin toss on unflagged.
     rng = np.random.default_rng(7)
     half = np.array([60.0, 35.0, 20.0])
-    pts = rng.uniform(-half, half, size=(6000, 3))
     area = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
-    face = rng.choice(3, size=len(pts), p=area / area.sum())  # even density: the flips fit as well
-    pts[np.arange(len(pts)), face] = half[face] * rng.choice([-1.0, 1.0], size=len(pts))
+
+    def box_surface(n):  # even density: the flips fit as well
+        pts = rng.uniform(-half, half, size=(n, 3))
+        face = rng.choice(3, size=n, p=area / area.sum())
+        pts[np.arange(n), face] = half[face] * rng.choice([-1.0, 1.0], size=n)
+        return pts
+
+    pts = box_surface(6000)
     T_gt = se3.make_T(se3.rotation_about_axis([1.0, 2.0, 0.5], 25.0), [5.0, -3.0, 2.0])
-    source = se3.apply(se3.invert(T_gt), pts) + rng.normal(0, 0.05, pts.shape)
+    # A second scan samples the surface afresh: the same points moved would fit the truth alone to the last point.
+    source = se3.apply(se3.invert(T_gt), box_surface(6000)) + rng.normal(0, 0.05, (6000, 3))
     cfg = CoarseConfig(use_network=False)
     r = coarse_align(source, pts, cfg)
     assert r.extra["ambiguous"] and "prior" in r.extra["ambiguous"], r.extra["hypotheses"]
@@ -161,3 +172,19 @@ def test_a_turn_about_a_bore_is_weakly_constrained_and_a_bracket_is_not():
 
     p = make_pair(3_500_002, family="bracket", n_points=6000, noise_mm=0.05)
     assert _weak_rotation(prepare(p.source, p.target, None), p.T_target_source, 2.0, CoarseConfig()) is None
+
+
+def test_the_dense_fitness_keeps_the_truth_a_quarter_turn_out_fits_at_the_verification_voxel():
+    # A table 4 pair (seed 30,000: a manifold, 200k points a view): at ~2,500 target points a quarter turn verifies
+    # at 0.943 and the truth at 0.829, so the verified fitness alone handed the fine stage a pose 75 mm off. At about
+    # a point spacing the truth pairs 0.95 of the raw points and the quarter turn under 0.85.
+    p = make_pair(
+        30_000, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+        translation="uniform", max_translation_mm=150.0,
+    )  # fmt: skip
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    hyps = r.extra["hypotheses"]
+    chosen = next(h for h in hyps if h["name"] == r.extra["chosen"])
+    assert max(h["fitness"] for h in hyps) - chosen["fitness"] > 0.05, "the verified fitness alone picks another pose"
+    assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 1.0
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0

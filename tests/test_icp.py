@@ -82,3 +82,24 @@ def test_the_numpy_final_gicp_is_open3ds_iteration():
     assert metrics.gt_point_rmse_mm(p.clean_source, a.T_target_source, b.T_target_source) < 1e-5
     assert abs(a.fitness - b.fitness) < 1e-9 and abs(a.rmse_mm - b.rmse_mm) < 1e-6
     assert metrics.gt_point_rmse_mm(p.clean_source, b.T_target_source, p.T_target_source) < 0.05
+
+
+def test_a_verified_start_begins_the_pyramid_at_its_voxel():
+    # With verified_start_voxels (off by default) a pose verified at voxel v starts the pyramid at v / 2 with the fine
+    # levels' estimator instead of a part-scale point-to-point level, and still lands on the truth.
+    from registration.icp import align_prepared
+    from registration.preprocess import prepare
+
+    p = _pair("manifold")
+    init = se3.compose(se3.make_T(se3.rotation_about_axis([0.2, 1.0, -0.4], 1.0), [1.0, -0.5, 0.8]), p.T_target_source)
+    prepared = prepare(p.source, p.target, None)
+    cfg = ICPConfig(verified_start_voxels=0.5)
+    verified = align_prepared(prepared.with_init(init, init_voxel_mm=6.0), cfg)
+    plain = align_prepared(prepared.with_init(init), cfg)
+    assert verified.extra["verified_start"] and not plain.extra["verified_start"]
+    assert verified.extra["voxels_mm"][0] <= 3.0 + 1e-9
+    assert plain.extra["voxels_mm"][0] == pytest.approx(0.04 * prepared.extent_mm)
+    assert len(verified.extra["levels"]) < len(plain.extra["levels"])
+    for r in (verified, plain):
+        assert r.converged, r.message
+        assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 0.05

@@ -16,7 +16,7 @@ from registration.coarse.fallback import FallbackConfig, global_register, pair_v
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
 from registration.icp import ICPConfig, align_prepared
-from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare
+from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare, random_subset
 from registration.results import StageResult
 
 
@@ -53,8 +53,19 @@ class CoarseConfig(Config):
     refine_fallback_below: float = Field(
         0.7, ge=0, le=1, description="best verified fitness below which a second RANSAC runs at half the voxel"
     )
-    finalist_margin: float = Field(0.06, ge=0, description="hypotheses this close to the top fitness are re-scored")
-    ambiguity_margin: float = Field(0.05, ge=0, description="a distinct finalist this close in fine fitness: ambiguous")
+    # 0.06 left out the truth on 2 of 96 table 4 pairs (a manifold 0.114 below a quarter turn, a gearbox housing 0.063
+    # below its 180 deg flip): at the verification voxel a near-symmetric wrong pose often overlaps more.
+    finalist_margin: float = Field(0.15, ge=0, description="hypotheses this close to the top fitness are re-scored")
+    # The finalists' fine poses are ranked by the fraction of raw source points within about a point spacing of a raw
+    # target point: voxel fitness at 2 fine voxels chose a symmetric wrong pose on 5 of 96 table 4 pairs, this dense
+    # fitness on 1 (the truth scores 0.02-0.12 higher on the other 4).
+    dense_points: int = Field(20_000, ge=100, description="raw source points of the finalists' dense fitness")
+    dense_gate_spacings: float = Field(1.2, gt=0, description="the dense fitness's inlier distance (point spacings)")
+    dense_screen_margin: float = Field(
+        0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
+    )
+    # The one wrong pick of 96 (a noisy manifold's flip) won by 0.036; the truth won by 0.02-0.12 where it was picked.
+    ambiguity_margin: float = Field(0.04, ge=0, description="a distinct finalist this close in dense fitness: flagged")
     ambiguity_deg: float = Field(10.0, gt=0, description="finalists further apart than this are distinct poses")
     weak_rotation_voxels: float = Field(
         0.9, ge=0, description="ambiguous when an ambiguity_deg turn moves the fit less (RMS, fine voxels); 0 = off"
@@ -111,7 +122,8 @@ def _principal_flips(target: np.ndarray) -> list[tuple[str, np.ndarray]]:
 def fine_score(
     source: np.ndarray, target: np.ndarray, T_target_source: np.ndarray, config: CoarseConfig | None = None
 ) -> tuple[float, float]:
-    """(fitness, rmse_mm) the stage's re-scoring gives one pose: its short ICP, then the finer voxel's.
+    """(dense fitness, rmse_mm) the stage's re-scoring gives one pose: its short ICP, the finer voxel's, then the
+    fraction of raw source points near the raw target that ranks the finalists.
 
     For diagnostics: the truth scored this way against the stage's answer says whether the geometry could have told
     them apart (a symmetric part's wrong pose that fits as well cannot be caught by any score of this kind)."""
@@ -119,26 +131,37 @@ def fine_score(
     p = prepare(source, target, None)
     verify = _Verifier(p, config)
     T, _, _ = verify(np.asarray(T_target_source, dtype=np.float64))
-    _, fitness, rmse = _Verifier(p, config, voxel=verify.voxel / config.fine_factor)(T)
-    return fitness, rmse
+    fine_voxel = verify.voxel / config.fine_factor
+    T, _, rmse = _Verifier(p, config, voxel=fine_voxel)(T)
+    return _dense_fitness(p, T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
 
 
 def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str | None:
     """Why the chosen pose is not unique, or None: another finalist, more than `ambiguity_deg` away, re-scored
-    within `ambiguity_margin` of its fine fitness. A near-symmetric part (a pump body, a gearbox housing) can fit
+    within `ambiguity_margin` of its dense fitness. A near-symmetric part (a pump body, a gearbox housing) can fit
     a wrong pose as well as the truth or better; no geometric score can choose there, only a prior can."""
     T_best = se3.from_list(best["T_target_source"])
-    fit = best.get("fine_fitness", best["fitness"])
+    fit = best.get("dense_fitness", best["fitness"])
     for h in finalists:
-        if h.get("fine_fitness") is None or h["fine_fitness"] < fit - config.ambiguity_margin:
+        if h.get("dense_fitness") is None or h["dense_fitness"] < fit - config.ambiguity_margin:
             continue
         angle = se3.geodesic_rotation_error_deg(se3.from_list(h["fine_T_target_source"])[:3, :3], T_best[:3, :3])
         if angle > config.ambiguity_deg:
             return (
-                f"{h['name']} fits {h['fine_fitness']:.3f} against {fit:.3f} at {angle:.0f} deg from the chosen pose "
+                f"{h['name']} fits {h['dense_fitness']:.3f} against {fit:.3f} at {angle:.0f} deg from the chosen pose "
                 "(near-symmetric part?): pass a robot-pose prior"
             )
     return None
+
+
+def _dense_fitness(p: Prepared, T_target_source: np.ndarray, gate_mm: float, n_points: int) -> float:
+    """Fraction of a raw source sample within gate_mm of a raw target point: at a gate near the point spacing a
+    symmetric wrong pose loses the points its mismatched holes, bosses and edges leave unpaired, which voxel
+    centroids at a few spacings blur over."""
+    index = p.cached_clouds(("target_knn",), lambda: knn_index(p.target))
+    sample = random_subset(p.source, n_points, seed=1)
+    _, d2 = nearest(index, se3.apply(T_target_source, sample))
+    return float(np.mean(d2[:, 0] <= gate_mm**2))
 
 
 def _weak_rotation(p: Prepared, T_target_source: np.ndarray, voxel: float, config: CoarseConfig) -> str | None:
@@ -295,7 +318,7 @@ def coarse_align(
         for turn_name, F in _round_axis_turns(target, config.round_axis_ratio, config.round_axis_turns_deg):
             add(f"{lead['name']}+{turn_name}", F @ T_lead)
     # Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features
-    # (holes, bosses, ribs) break the near-symmetries; highest fine fitness wins, ties to the lower residual.
+    # (holes, bosses, ribs) break the near-symmetries; the highest dense fitness wins, ties to the lower residual.
     top = max(h["fitness"] for h in hypotheses)
     finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
     fine_voxel = verify.voxel / config.fine_factor
@@ -309,21 +332,37 @@ def coarse_align(
             groups.append((T_h, [h]))
         else:
             group[1].append(h)
+    gate = config.dense_gate_spacings * p.spacing_mm
+    if len(groups) > 1 and config.fine_factor > 1:
+        t = time.perf_counter()
+        # Screened first at their verified poses (a kNN query each): a flip 0.1 below the best there was never the
+        # truth on 96 table 4 pairs (the truth screened 0.04-0.07 below a wrong pose at most), and each fine
+        # verification it saves costs 0.1-0.2 s at 200k points.
+        screen = [_dense_fitness(p, T_g, gate, config.dense_points // 4) for T_g, _ in groups]
+        for (_, members), d in zip(groups, screen, strict=True):
+            for h in members:
+                h["screen_dense_fitness"] = d
+        groups = [g for g, d in zip(groups, screen, strict=True) if d >= max(screen) - config.dense_screen_margin]
+        timings["dense_screen"] = time.perf_counter() - t
     if len(groups) > 1 and config.fine_factor > 1:
         fine = _Verifier(p, config, voxel=fine_voxel)
         t = time.perf_counter()
         for T_g, members in groups:
             T_f, f_fit, f_rmse = fine(T_g)
+            dense = _dense_fitness(p, T_f, gate, config.dense_points)
             for h in members:
-                h.update({"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f)})
+                h.update({"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f),
+                          "dense_fitness": dense})  # fmt: skip
         timings["fine_rescore_runs"] = len(groups)
         timings["fine_rescore"] = time.perf_counter() - t
-        top_f = max(h["fine_fitness"] for h in finalists)
-        best = min((h for h in finalists if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
+        rescored = [h for h in finalists if "dense_fitness" in h]
+        top_d = max(h["dense_fitness"] for h in rescored)
+        # Within 0.01 the dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
+        best = min((h for h in rescored if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
         best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
-        best = _leader(hypotheses)
+        best = _leader(groups[0][1] if len(groups) == 1 else hypotheses)
     ambiguous = None
     if best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
         ambiguous = _ambiguous(best, finalists, config)
