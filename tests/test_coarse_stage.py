@@ -188,3 +188,17 @@ def test_the_dense_fitness_keeps_the_truth_a_quarter_turn_out_fits_at_the_verifi
     assert max(h["fitness"] for h in hyps) - chosen["fitness"] > 0.05, "the verified fitness alone picks another pose"
     assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 1.0
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+
+
+def test_a_finalist_that_stopped_short_is_ranked_by_fine_fitness_and_flagged():
+    # A table 4 flat cover (seed 10,022, 200k points): the truth's hypotheses verify to a pose 8.7 deg off that fits
+    # 0.82 at the fine voxel but 0.33 at a point spacing, its clean 180 deg flip 0.78 and 0.83. The dense fitness
+    # cannot rank a pose that has not converged: the fine fitness does, and the pose is flagged for review (the
+    # fine channels take this one to the truth).
+    p = make_pair(
+        10_022, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+        translation="uniform", max_translation_mm=150.0,
+    )  # fmt: skip
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
+    assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]

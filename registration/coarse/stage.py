@@ -61,6 +61,9 @@ class CoarseConfig(Config):
     # fitness on 1 (the truth scores 0.02-0.12 higher on the other 4).
     dense_points: int = Field(20_000, ge=100, description="raw source points of the finalists' dense fitness")
     dense_gate_spacings: float = Field(1.2, gt=0, description="the dense fitness's inlier distance (point spacings)")
+    converged_dense_ratio: float = Field(
+        0.7, ge=0, le=1, description="dense / fine fitness below which the fine leader is unconverged (fine ranks)"
+    )
     dense_screen_margin: float = Field(
         0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
     )
@@ -337,12 +340,17 @@ def coarse_align(
         t = time.perf_counter()
         # Screened first at their verified poses (a kNN query each): a flip 0.1 below the best there was never the
         # truth on 96 table 4 pairs (the truth screened 0.04-0.07 below a wrong pose at most), and each fine
-        # verification it saves costs 0.1-0.2 s at 200k points.
+        # verification it saves costs 0.1-0.2 s at 200k points. The leader (top verified fitness) is never dropped:
+        # a flat cover's truth verified 8 mm off screened 0.31 against its flip's 0.79, and its fine pose wins.
         screen = [_dense_fitness(p, T_g, gate, config.dense_points // 4) for T_g, _ in groups]
         for (_, members), d in zip(groups, screen, strict=True):
             for h in members:
                 h["screen_dense_fitness"] = d
-        groups = [g for g, d in zip(groups, screen, strict=True) if d >= max(screen) - config.dense_screen_margin]
+        lead = _leader(finalists)
+        groups = [
+            g for g, d in zip(groups, screen, strict=True)
+            if d >= max(screen) - config.dense_screen_margin or any(h is lead for h in g[1])
+        ]  # fmt: skip
         timings["dense_screen"] = time.perf_counter() - t
     if len(groups) > 1 and config.fine_factor > 1:
         fine = _Verifier(p, config, voxel=fine_voxel)
@@ -356,15 +364,29 @@ def coarse_align(
         timings["fine_rescore_runs"] = len(groups)
         timings["fine_rescore"] = time.perf_counter() - t
         rescored = [h for h in finalists if "dense_fitness" in h]
-        top_d = max(h["dense_fitness"] for h in rescored)
-        # Within 0.01 the dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
-        best = min((h for h in rescored if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
+        top_f = max(h["fine_fitness"] for h in rescored)
+        fine_lead = min((h for h in rescored if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
+        # The dense fitness ranks converged poses. A best-fitting finalist that scores far lower at a point spacing
+        # than at two fine voxels stopped short (a flat cover 8.7 deg off, 0.33 against 0.82: the fine channels
+        # take it to the truth from there, its clean 180 deg flip scored 0.83): then the fine fitness ranks, flagged.
+        unconverged = fine_lead["dense_fitness"] < config.converged_dense_ratio * fine_lead["fine_fitness"]
+        if unconverged:
+            best = fine_lead
+        else:
+            top_d = max(h["dense_fitness"] for h in rescored)
+            # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
+            best = min((h for h in rescored if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
         best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
-        best = _leader(groups[0][1] if len(groups) == 1 else hypotheses)
+        best, unconverged = _leader(groups[0][1] if len(groups) == 1 else hypotheses), False
     ambiguous = None
-    if best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
+    if best["name"] != "prior" and unconverged:
+        ambiguous = (
+            f"{best['name']} fits {best['fine_fitness']:.3f} at the fine voxel but only {best['dense_fitness']:.3f} "
+            "at a point spacing: the finalists could not be ranked at full resolution; pass a robot-pose prior"
+        )
+    elif best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
         ambiguous = _ambiguous(best, finalists, config)
         if ambiguous is None and config.weak_rotation_voxels > 0:
             t = time.perf_counter()
