@@ -174,14 +174,19 @@ def test_a_turn_about_a_bore_is_weakly_constrained_and_a_bracket_is_not():
     assert _weak_rotation(prepare(p.source, p.target, None), p.T_target_source, 2.0, CoarseConfig()) is None
 
 
+def _table4_pair(seed: int):
+    """A clean pair of `bench medpnet`'s protocol (bench.medpnet._pairs): 60 deg per axis, 150 mm, 200k points."""
+    return make_pair(
+        seed, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+        translation="uniform", max_translation_mm=150.0,
+    )  # fmt: skip
+
+
 def test_the_dense_fitness_keeps_the_truth_a_quarter_turn_out_fits_at_the_verification_voxel():
     # A table 4 pair (seed 30,000: a manifold, 200k points a view): at ~2,500 target points a quarter turn verifies
     # at 0.943 and the truth at 0.829, so the verified fitness alone handed the fine stage a pose 75 mm off. At about
     # a point spacing the truth pairs 0.95 of the raw points and the quarter turn under 0.85.
-    p = make_pair(
-        30_000, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
-        translation="uniform", max_translation_mm=150.0,
-    )  # fmt: skip
+    p = _table4_pair(30_000)
     r = coarse_align(p.source, p.target, CoarseConfig())
     hyps = r.extra["hypotheses"]
     chosen = next(h for h in hyps if h["name"] == r.extra["chosen"])
@@ -195,10 +200,7 @@ def test_a_finalist_that_stopped_short_is_ranked_by_fine_fitness_and_flagged():
     # 0.82 at the fine voxel but 0.33 at a point spacing, its clean 180 deg flip 0.78 and 0.83. The dense fitness
     # cannot rank a pose that has not converged: the fine fitness does, and the pose is flagged for review (the
     # fine channels take this one to the truth).
-    p = make_pair(
-        10_022, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
-        translation="uniform", max_translation_mm=150.0,
-    )  # fmt: skip
+    p = _table4_pair(10_022)
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
     assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]

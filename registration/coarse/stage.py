@@ -58,7 +58,7 @@ class CoarseConfig(Config):
     finalist_margin: float = Field(0.15, ge=0, description="hypotheses this close to the top fitness are re-scored")
     # The finalists' fine poses are ranked by the fraction of raw source points within about a point spacing of a raw
     # target point: voxel fitness at 2 fine voxels chose a symmetric wrong pose on 5 of 96 table 4 pairs, this dense
-    # fitness on 1 (the truth scores 0.02-0.12 higher on the other 4).
+    # fitness on 2 (on one no hypothesis was near the truth); the truth scored 0.02-0.12 higher on the other 3.
     dense_points: int = Field(20_000, ge=100, description="raw source points of the finalists' dense fitness")
     dense_gate_spacings: float = Field(1.2, gt=0, description="the dense fitness's inlier distance (point spacings)")
     converged_dense_ratio: float = Field(
@@ -379,7 +379,7 @@ def coarse_align(
         best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
-        best, unconverged = _leader(groups[0][1] if len(groups) == 1 else hypotheses), False
+        best, unconverged = _leader(hypotheses), False  # the screen never drops the leader's pose
     ambiguous = None
     if best["name"] != "prior" and unconverged:
         ambiguous = (
