@@ -162,7 +162,8 @@ def _dense_fitness(p: Prepared, T_target_source: np.ndarray, gate_mm: float, n_p
     symmetric wrong pose loses the points its mismatched holes, bosses and edges leave unpaired, which voxel
     centroids at a few spacings blur over."""
     index = p.cached_clouds(("target_knn",), lambda: knn_index(p.target))
-    sample = random_subset(p.source, n_points, seed=1)
+    # The same sample for every pose scored (one draw from 200k points, not one per finalist).
+    sample = p.cached_clouds(("source_sample", n_points), lambda: random_subset(p.source, n_points, seed=1))
     _, d2 = nearest(index, se3.apply(T_target_source, sample))
     return float(np.mean(d2[:, 0] <= gate_mm**2))
 
