@@ -222,8 +222,9 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         for i, pair in enumerate(pairs):
             src, tgt = pair.source, pair.target
             res, s = _timed(lambda: register(src, tgt, config, models))  # noqa: B023
-            # The coarse stage's ambiguity flag: what a user sees as "to review" (a symmetric part, no prior).
-            flagged = bool(res.stages["coarse"].extra.get("ambiguous"))
+            # What a user sees as "to review": the coarse pose was not unique (a symmetric part, no prior), or the
+            # target's sensor rules the final pose out.
+            flagged = bool(res.review)
             rows["medpnet"].append(
                 {**_errors(pair, res.T_target_source), "seconds": s, "error": res.error, "flagged": flagged}
             )

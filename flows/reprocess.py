@@ -296,7 +296,12 @@ def summarise(window: tuple[date, date], refs, skipped, outcomes, wall_s: float)
         "pair_seconds": col("seconds"),
         "wall_seconds": wall_s,
         "previews": {k: m["preview_path"] for k, m in done.items() if m.get("preview_path")},
-        "needs_review": {k: m["coarse_ambiguous"] for k, m in done.items() if m.get("coarse_ambiguous")},
+        # Archives written before the visibility review carry only the coarse flag.
+        "needs_review": {
+            k: m.get("review") or f"coarse pose ambiguous: {m['coarse_ambiguous']}"
+            for k, m in done.items()
+            if m.get("review") or m.get("coarse_ambiguous")
+        },
     }
 
 
@@ -324,8 +329,9 @@ def summary_markdown(s: dict) -> str:
         lines += ["", "## Previews", ""]
         lines += [f"- [{k}](file://{v})" for k, v in sorted(s["previews"].items())]
     if s.get("needs_review"):
-        # Done, but the coarse pose was not unique: a wrong symmetric pose is a plausible answer there.
-        lines += ["", "## Registered, to review (ambiguous coarse pose)", "", "| pair | why |", "| --- | --- |"]
+        # Done, but the coarse pose was not unique or the target's sensor rules the final pose out: a wrong
+        # symmetric or slid pose is a plausible answer there.
+        lines += ["", "## Registered, to review", "", "| pair | why |", "| --- | --- |"]
         lines += [f"| {k} | {str(v).replace('|', '/')[:300]} |" for k, v in sorted(s["needs_review"].items())]
     if s["failures"]:
         lines += ["", "## Failed pairs", "", "| pair | error |", "| --- | --- |"]

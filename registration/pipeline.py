@@ -23,6 +23,7 @@ from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
 from registration.preprocess import Prepared, as_points, knn_index, nearest, prepare
 from registration.results import RegistrationResult, StageResult
+from registration.visibility import VisibilityConfig, pose_violation, scan_view
 
 
 class PipelineConfig(Config):
@@ -142,6 +143,7 @@ def coarse_stage(
     models: Models,
     prior_T_target_source: np.ndarray | None = None,
     prepared: Prepared | None = None,
+    target_is_scan: bool = True,
 ) -> StageResult:
     """The pipeline's coarse stage: `coarse_align`, then the robot-pose prior kept when it verifies nearly as well.
 
@@ -149,11 +151,32 @@ def coarse_stage(
     """
     coarse = coarse_align(
         source, target, config.coarse, model=models.coarse, prior_T_target_source=prior_T_target_source,
-        prepared=prepared,
+        prepared=prepared, target_is_scan=target_is_scan,
     )  # fmt: skip
     if prior_T_target_source is not None:
         _prefer_prior(coarse, config)
     return coarse
+
+
+def review_visibility(
+    prepared: Prepared, fused: StageResult, config: VisibilityConfig, target_is_scan: bool = True
+) -> None:
+    """Test the final pose against the target's range image: `fused.extra` gets `visibility_violation` and, where
+    the target's sensor rules the pose out, a `review` note. The coarse stage's scores could not tell that pose
+    from the truth (a gearbox housing slid 6 mm along its faces put 8 % of its points in the target's free space),
+    so the pair is registered and marked for a person's look, not failed."""
+    if not target_is_scan or not fused.converged:
+        return
+    violation = pose_violation(prepared, fused.T_target_source, config)
+    if violation is None:
+        return
+    fused.extra["visibility_violation"] = violation
+    if violation > config.max_violation:
+        fused.extra["review"] = (
+            f"the final pose puts {100 * violation:.1f} % of the source where the target's sensor saw through (free "
+            f"space or background; at most {100 * config.max_violation:.1f} % for a right pose): a pose slid along a "
+            "face or flipped, or the target is not a raw scan in its sensor frame (coarse.visibility.enabled: false)"
+        )
 
 
 def _is_mesh(target) -> bool:
@@ -171,7 +194,8 @@ def register(
     t0 = time.perf_counter()
     config = config or PipelineConfig()
     source = as_points(source, "source", config.min_points)
-    if _is_mesh(target):
+    target_is_scan = not _is_mesh(target)  # a CAD model's sample has no sensor: no visibility test
+    if not target_is_scan:
         as_points(target.vertices, "target mesh", 3)
         target = sample_mesh(target.vertices, target.triangles, point_spacing_mm(source), config)
     target = as_points(target, "target", config.min_points)
@@ -182,7 +206,7 @@ def register(
     # One preparation (stray removal, scale, voxel levels with normals) serves the coarse verification and
     # both fine channels.
     prepared = prepare(source, target, None)
-    coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared)
+    coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared, target_is_scan)
     surface = None
     # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
     prepared = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
@@ -191,14 +215,19 @@ def register(
         # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, ~0.1 s
         # at 200k points) is built on the thread NDT frees, while ICP still runs.
         surface_future = channel_pool().submit(residual_surface, target, config.fusion)
+        # And the target's range image for the final pose's visibility test (cached on the pair, ~0.1 s).
+        view_future = channel_pool().submit(scan_view, prepared, config.coarse.visibility) if target_is_scan else None
         icp, ndt = collect_channels(futures, coarse.T_target_source)
         surface = surface_future.result()
+        if view_future is not None:
+            view_future.result()
     else:
         icp, ndt = run_channels(
             source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
             parallel=False, prepared=prepared,
         )  # fmt: skip
     fused = fuse_transforms(source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface)
+    review_visibility(prepared, fused, config.coarse.visibility, target_is_scan)
 
     error = None
     if not fused.converged or fused.fitness < config.min_fitness:

@@ -189,6 +189,9 @@ class Prepared:
     # The voxel at which init_T_target_source was verified (the coarse stage's), None if unverified: the fine
     # pyramids need not start coarser than that.
     init_voxel_mm: float | None = None
+    # The target's points dropped as stray returns: most are real returns where the beams graze a surface (sparse
+    # there), which a visibility test needs (registration.visibility).
+    target_strays: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)
     _levels: dict = field(default_factory=dict, repr=False)
     # Open3D clouds per level (normals estimated): not picklable, so dropped when the pair is sent to a worker.
     _clouds: dict = field(default_factory=dict, repr=False)
@@ -238,15 +241,15 @@ def prepare(source, target, init_T_target_source, stray_spacings: float = 4.0, s
     init = as_transform(init_T_target_source if init_T_target_source is not None else np.eye(4), "init_T_target_source")
     extent = robust_extent_mm(tgt)
     spacing = point_spacing_mm(tgt, extent)
-    removed = (0, 0)
+    removed, strays = (0, 0), np.empty((0, 3))
     if stray_min_points > 1:
         ms = density_mask(src, stray_spacings * spacing, stray_min_points)
         mt = density_mask(tgt, stray_spacings * spacing, stray_min_points)
         # A sparse cloud could lose most of itself: then it has no strays to speak of, keep it whole.
         if ms.mean() > 0.5 and mt.mean() > 0.5:
             removed = (int((~ms).sum()), int((~mt).sum()))
-            src, tgt = src[ms], tgt[mt]
-    return Prepared(src, tgt, init, extent, spacing, removed)
+            src, tgt, strays = src[ms], tgt[mt], tgt[~mt]
+    return Prepared(src, tgt, init, extent, spacing, removed, target_strays=strays)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, weights: np.ndarray | None = None):

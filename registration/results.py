@@ -63,6 +63,17 @@ class RegistrationResult:
     config_fingerprint: str = ""
     error: str | None = None
 
+    @property
+    def review(self) -> str | None:
+        """Why a person should look at this registered pair, or None: the coarse pose was not unique (a
+        near-symmetric part without a prior), or the target's sensor rules the final pose out."""
+        coarse, fused = self.stages.get("coarse"), self.stages.get("fused")
+        reasons = [
+            f"coarse pose ambiguous: {coarse.extra['ambiguous']}" if coarse and coarse.extra.get("ambiguous") else None,
+            f"visibility: {fused.extra['review']}" if fused and fused.extra.get("review") else None,
+        ]
+        return "; ".join(r for r in reasons if r) or None
+
     def to_json(self) -> dict:
         """The `medpnet register` JSON: T_target_source, fitness, rmse_mm, seconds, stages, ..."""
         return {
@@ -75,6 +86,7 @@ class RegistrationResult:
             "model_versions": dict(self.model_versions),
             "config_fingerprint": self.config_fingerprint,
             "error": self.error,
+            "review": self.review,
         }
 
     @classmethod

@@ -174,11 +174,14 @@ def _seed(pair: PairData, coarse: StageResult | None) -> np.ndarray:
 
 @stage_task("fuse")
 def fuse_task(pair: PairData, icp: StageResult, ndt: StageResult, spec: RunSpec, pair_name: str = "") -> StageResult:
-    """Fusion MLP weight, geodesic blend, epsilon filter."""
+    """Fusion MLP weight, geodesic blend, epsilon filter; then the final pose's visibility test."""
     from registration.fusion import fuse_transforms
+    from registration.pipeline import review_visibility
 
     config, models = pipeline_for(spec)
-    return fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion)
+    fused = fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion)
+    review_visibility(prepared(pair), fused, config.coarse.visibility)  # as `register` does: scans, sensor frames
+    return fused
 
 
 def pair_metrics(pair: PairData, result: RegistrationResult) -> dict:
@@ -193,6 +196,11 @@ def pair_metrics(pair: PairData, result: RegistrationResult) -> dict:
     if coarse is not None and coarse.extra.get("ambiguous"):
         # Registered, but another pose fitted nearly as well (a near-symmetric part without a prior): to review.
         out["coarse_ambiguous"] = coarse.extra["ambiguous"]
+    if result.review:  # that, or the target's sensor rules the final pose out
+        out["review"] = result.review
+    fused = result.stages.get("fused")
+    if fused is not None and fused.extra.get("visibility_violation") is not None:
+        out["visibility_violation"] = float(fused.extra["visibility_violation"])
     if pair.gt_T_target_source is not None:
         T, gt = result.T_target_source, pair.gt_T_target_source
         out["rotation_error_deg"] = metrics.rotation_error_deg(T, gt)

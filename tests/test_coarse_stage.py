@@ -174,10 +174,10 @@ def test_a_turn_about_a_bore_is_weakly_constrained_and_a_bracket_is_not():
     assert _weak_rotation(prepare(p.source, p.target, None), p.T_target_source, 2.0, CoarseConfig()) is None
 
 
-def _table4_pair(seed: int):
-    """A clean pair of `bench medpnet`'s protocol (bench.medpnet._pairs): 60 deg per axis, 150 mm, 200k points."""
+def _table4_pair(seed: int, noise_mm: float = 0.0):
+    """A pair of `bench medpnet`'s protocol (bench.medpnet._pairs): 60 deg per axis, 150 mm, 200k points."""
     return make_pair(
-        seed, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+        seed, n_points=200_000, noise_mm=noise_mm, rotation="per_axis", max_rotation_deg=60.0,
         translation="uniform", max_translation_mm=150.0,
     )  # fmt: skip
 
@@ -204,3 +204,22 @@ def test_a_finalist_that_stopped_short_is_ranked_by_fine_fitness_and_flagged():
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
     assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]
+
+
+def test_a_quarter_turn_that_out_fits_the_truth_is_ruled_out_by_the_target_sensor():
+    # `bench medpnet`'s noisy pair 26 (seed 20,026, a pump body, 200k points): RANSAC's quarter turn about the bore
+    # pairs more raw points than the truth (0.921 against 0.896) and fits tighter, but puts 3 % of the source
+    # outside the part's silhouette as the target's sensor saw it; the truth puts none there.
+    p = _table4_pair(20_026, noise_mm=0.1)
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert not r.extra["ambiguous"]
+    assert r.extra["visibility_violation"] < 0.002
+    hyps = r.extra["hypotheses"]
+    rival = max((h for h in hyps if "dense_fitness" in h), key=lambda h: h["dense_fitness"])
+    assert rival["dense_fitness"] > max(h.get("dense_fitness", 0) for h in hyps if h["name"] == r.extra["chosen"])
+    assert rival["visibility_violation"] > 0.002
+    # Without the test (a target that is not a raw scan in its sensor frame) the quarter turn wins, flagged.
+    off = coarse_align(p.source, p.target, CoarseConfig(visibility={"enabled": False}))
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 45.0
+    assert off.extra["ambiguous"] and off.extra["visibility_violation"] is None

@@ -419,6 +419,6 @@ def test_ambiguous_coarse_poses_are_listed_for_review_in_the_run_summary():
     assert "coarse_ambiguous" not in pair_metrics(pair, result)
     outcomes = {"2026-12-01/S1/0-1": ("done", flagged), "2026-12-01/S1/1-2": ("done", pair_metrics(pair, result))}
     s = summarise((date(2026, 12, 1), date(2026, 12, 1)), list(outcomes), [], outcomes, 3.0)
-    assert s["done"] == 2 and s["needs_review"] == {"2026-12-01/S1/0-1": why}
+    assert s["done"] == 2 and s["needs_review"] == {"2026-12-01/S1/0-1": f"coarse pose ambiguous: {why}"}
     md = summary_markdown(s)
     assert "to review" in md and "2026-12-01/S1/0-1" in md and "1-2 |" not in md

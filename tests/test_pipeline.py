@@ -41,6 +41,8 @@ def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
     # Noisy flat cover: the fusion residual cannot see NDT sliding 0.2 mm in-plane (README, Table 4), hence 0.2.
     assert _gt_rmse(pair, res.T_target_source) < (0.1 if noise == 0 else 0.2)
     assert se3.is_rigid(res.T_target_source)
+    # The target's sensor allows the right pose: no review.
+    assert res.review is None and res.stages["fused"].extra["visibility_violation"] < 0.002
     w = res.fusion_weights
     assert abs(w["icp"] + w["ndt"] - 1) < 1e-9 and 0 <= w["ndt"] <= 1
     assert "fusion" in res.model_versions and ("coarse" in res.model_versions) == config.coarse.use_network
@@ -123,3 +125,22 @@ def test_a_wrong_robot_prior_does_not_outvote_the_geometry(config, models):
     r = coarse_stage(pair.source, pair.target, config, models, wrong)
     assert r.extra["chosen"] != "prior"
     assert metrics.rotation_error_deg(r.T_target_source, pair.T_target_source) < 10.0
+
+
+def test_a_slid_pose_the_target_sensor_rules_out_is_marked_for_review(config, models):
+    # A table 4 gearbox housing (seed 30,011, clean, 200k points a view) on which every coarse finalist slid along
+    # its faces and the fine channels kept the slide (6 mm off): the fits cannot tell, the target's sensor can (8 %
+    # of the source lies where its beams went through). The pair is registered and marked for review.
+    pair = make_pair(
+        30_011, n_points=200_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+        translation="uniform", max_translation_mm=150.0,
+    )  # fmt: skip
+    res = register(pair.source, pair.target, config, models)
+    assert res.error is None
+    fused = res.stages["fused"]
+    # The known miss (README: known failures); when a stage learns to find the truth here, this pair moves to the
+    # recovered tests and the review must go away with it.
+    assert _gt_rmse(pair, res.T_target_source) > 1.0
+    assert fused.extra["visibility_violation"] > 0.002
+    assert res.review and "sensor saw through" in res.review
+    assert res.to_json()["review"] == res.review

@@ -89,7 +89,7 @@ def demo(
     for pair_id, error in summary["failures"].items():
         console.print(f"[red]failed[/red] {pair_id}: {error}")
     for pair_id, why in summary.get("needs_review", {}).items():
-        console.print(f"[yellow]review[/yellow] {pair_id}: coarse pose ambiguous: {why}")
+        console.print(f"[yellow]review[/yellow] {pair_id}: {why}")
     console.print(f"catalog: {storage.catalog_path}\narchives: {storage.archive_root / 'results' / day.isoformat()}")
     if summary["failed"]:
         raise typer.Exit(1)

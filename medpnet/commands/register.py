@@ -89,9 +89,8 @@ def _summary(name: str, result) -> str:
         lines.append(
             f"  on the target surface: {scores}, fused {fused.rmse_mm:.4f} mm; referee {referee}; polish {polish}"
         )
-    coarse = result.stages.get("coarse")
-    if coarse is not None and coarse.extra.get("ambiguous"):
-        lines.append(f"  warning: coarse pose ambiguous: {coarse.extra['ambiguous']}")
+    if result.review:
+        lines.append(f"  warning: {result.review}")
     return "\n".join(lines)
 
 

@@ -18,6 +18,7 @@ from registration.config import Config
 from registration.icp import ICPConfig, align_prepared
 from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare, random_subset
 from registration.results import StageResult
+from registration.visibility import VisibilityConfig, pose_violation
 
 
 class CoarseConfig(Config):
@@ -74,6 +75,9 @@ class CoarseConfig(Config):
         0.9, ge=0, description="ambiguous when an ambiguity_deg turn moves the fit less (RMS, fine voxels); 0 = off"
     )
     fine_factor: float = Field(2.5, ge=1, description="finer re-scoring voxel = verification voxel / this (1 = off)")
+    # Raw scans come off the scanner in its frame: a finalist that puts source points where the target's beams went
+    # through (free space) or hit nothing (background) is wrong, however well it overlaps.
+    visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
 
 
 def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -139,15 +143,24 @@ def fine_score(
     return _dense_fitness(p, T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
 
 
+def _ruled_out(h: dict, config: CoarseConfig) -> bool:
+    """The target's sensor says this finalist's pose cannot be (see `registration.visibility`)."""
+    violation = h.get("visibility_violation")
+    return violation is not None and violation > config.visibility.max_violation
+
+
 def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str | None:
     """Why the chosen pose is not unique, or None: another finalist, more than `ambiguity_deg` away, re-scored
     within `ambiguity_margin` of its dense fitness. A near-symmetric part (a pump body, a gearbox housing) can fit
     a wrong pose as well as the truth or better; no geometric score can choose there, only a prior can."""
     T_best = se3.from_list(best["T_target_source"])
     fit = best.get("dense_fitness", best["fitness"])
+    allowed = not _ruled_out(best, config)
     for h in finalists:
         if h.get("dense_fitness") is None or h["dense_fitness"] < fit - config.ambiguity_margin:
             continue
+        if allowed and _ruled_out(h, config):
+            continue  # the target's sensor rules it out: it is no rival
         angle = se3.geodesic_rotation_error_deg(se3.from_list(h["fine_T_target_source"])[:3, :3], T_best[:3, :3])
         if angle > config.ambiguity_deg:
             return (
@@ -246,11 +259,13 @@ def coarse_align(
     model: CoarseModel | None = None,
     prior_T_target_source: np.ndarray | None = None,
     prepared: Prepared | None = None,
+    target_is_scan: bool = True,
 ) -> StageResult:
     """Coarse T_target_source: the best-verified of the network, fallback, prior, identity and centroid guesses.
 
     `prepared` (from `registration.preprocess.prepare` on the same clouds) skips a second preparation; the
-    pipeline passes the one its fine channels reuse.
+    pipeline passes the one its fine channels reuse. `target_is_scan` False (a CAD model's sample): no visibility
+    test, whatever `config.visibility` says.
     """
     config = config or CoarseConfig()
     t0 = time.perf_counter()
@@ -374,9 +389,20 @@ def coarse_align(
         if unconverged:
             best = fine_lead
         else:
-            top_d = max(h["dense_fitness"] for h in rescored)
+            if target_is_scan:
+                t = time.perf_counter()
+                for _, members in groups:
+                    T_f = se3.from_list(members[0]["fine_T_target_source"])
+                    violation = pose_violation(p, T_f, config.visibility)  # None: the test does not apply
+                    for h in members:
+                        h["visibility_violation"] = violation
+                timings["visibility"] = time.perf_counter() - t
+            # A pose the target's sensor rules out does not compete while one it allows remains; when none is allowed
+            # (all finalists slid, or the target is no raw scan) the dense fitness ranks them all.
+            ranked = [h for h in rescored if not _ruled_out(h, config)] or rescored
+            top_d = max(h["dense_fitness"] for h in ranked)
             # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
-            best = min((h for h in rescored if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
+            best = min((h for h in ranked if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
         best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
@@ -410,5 +436,6 @@ def coarse_align(
             "voxel_mm": verify.voxel,
             "timings": timings,
             "ambiguous": ambiguous,
+            "visibility_violation": best.get("visibility_violation"),
         },
     )

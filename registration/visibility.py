@@ -1,0 +1,179 @@
+"""Visibility consistency of a pose against the target scan as its sensor saw it (Huber & Hebert's free-space test).
+
+A raw scan comes off the scanner in its sensor frame, the sensor at the origin. Under the right pose every source
+point the target's sensor faces is either on the target's surface or behind it (occluded); it is never in front of
+it (the beam went through there: free space) and never where the beam hit nothing at all (background, around the
+part's silhouette). A near-symmetric wrong pose that overlaps as well as the truth, or better, by point distances
+(a pump body a quarter turn about its bore, a manifold flipped end for end) usually puts a few percent of the
+source in such places; the truth puts next to none there (at most 0.05 % on 128 table 4 pairs).
+
+Surfaces the target's sensor would see at grazing incidence take no part: a scanner loses those returns (a thin wall
+seen edge-on), so its free space behind them is not evidence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field
+
+from registration import se3
+from registration.config import Config
+from registration.preprocess import Prepared, estimate_normals, random_subset
+
+# Beyond this angle from the mean ray the gnomonic projection stretches without bound; a raw scan's field of view is
+# far narrower, so a cloud reaching it is not in a sensor frame (a CAD model sampled, a merged or world-frame cloud).
+_MAX_RAY_ANGLE_DEG = 70.0
+
+
+class VisibilityConfig(Config):
+    """The visibility test of a pose against the target's range image."""
+
+    # On 128 table 4 pairs the truth put at most 0.05 % of the source where the target's sensor rules it out
+    # (surfaces faced within 60 deg); the near-symmetric wrong poses that out-scored it by dense fitness 0.5-3.5 %.
+    enabled: bool = Field(
+        True, description="the target is a raw scan in its sensor frame (scanner at the origin, as scans come off it)"
+    )
+    max_violation: float = Field(0.002, ge=0, le=1, description="a pose putting more of the source there is ruled out")
+    incidence_deg: float = Field(60.0, gt=0, le=90, description="only surfaces faced within this angle are tested")
+    depth_spacings: float = Field(3.0, gt=0, description="free space starts this far in front of the target (spacings)")
+    pixel_spacings: float = Field(1.5, gt=0, description="range-image pixel (target point spacings at the part)")
+    sample_points: int = Field(20_000, ge=100, description="source points tested")
+
+
+@dataclass(frozen=True)
+class Violations:
+    """Fractions of the source points tested: in the target's free space, on its background (inside the part's
+    outline in the range image but where no return came back), and beyond the range image (outside the silhouette's
+    bounding box, where only background is possible when the part is whole in view, as the scan cell frames it)."""
+
+    free_space: float
+    background: float
+    outside: float
+
+    @property
+    def total(self) -> float:
+        return self.free_space + self.background + self.outside
+
+
+class RangeImage:
+    """The target cloud as its sensor saw it: a gnomonic image about the mean ray with the nearest range per pixel."""
+
+    def __init__(self, target: np.ndarray, spacing_mm: float, pixel_spacings: float = 1.5):
+        ranges = np.linalg.norm(target, axis=1)
+        rays = target / ranges[:, None]
+        z = rays.mean(axis=0)
+        z /= np.linalg.norm(z)
+        a = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        x = np.cross(a, z)
+        x /= np.linalg.norm(x)
+        self.R_image_sensor = np.stack([x, np.cross(z, x), z])
+        self.pixel = pixel_spacings * spacing_mm / float(np.median(ranges))
+        uv, _ = self._project(target)
+        self.lo = uv.min(axis=0) - 2.0 * self.pixel
+        ij = self._pixels(uv)
+        self.shape = (int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3)
+        img = np.full(self.shape, np.inf)
+        np.minimum.at(img, (ij[:, 0], ij[:, 1]), ranges)
+        # The nearest range of each 3x3 neighbourhood: closes the gaps between beams, and a point just off a pixel
+        # that a surface covers compares against that surface.
+        pad = np.pad(img, 1, constant_values=np.inf)
+        h, w = self.shape
+        shifts = [pad[1 + i : 1 + i + h, 1 + j : 1 + j + w] for i in (-1, 0, 1) for j in (-1, 0, 1)]
+        self.range_mm = np.minimum.reduce(shifts)
+        occupied = np.isfinite(self.range_mm)
+        rows, cols = occupied.any(axis=1), occupied.any(axis=0)
+        # The outline: per row and per column, the first and last pixel with a return.
+        self.row_lo = np.where(rows, occupied.argmax(axis=1), w)
+        self.row_hi = np.where(rows, w - 1 - occupied[:, ::-1].argmax(axis=1), -1)
+        self.col_lo = np.where(cols, occupied.argmax(axis=0), h)
+        self.col_hi = np.where(cols, h - 1 - occupied[::-1, :].argmax(axis=0), -1)
+
+    @staticmethod
+    def for_scan(target: np.ndarray, spacing_mm: float, pixel_spacings: float = 1.5) -> RangeImage | None:
+        """The range image of a raw scan, or None when the cloud cannot be one (a point at or behind the sensor
+        plane, or rays spread wider than a scanner's field of view)."""
+        ranges = np.linalg.norm(target, axis=1)
+        if len(target) < 10 or not np.all(ranges > 0):
+            return None
+        rays = target / ranges[:, None]
+        mean = rays.mean(axis=0)
+        if np.linalg.norm(mean) < 1e-6:
+            return None
+        cos = rays @ (mean / np.linalg.norm(mean))
+        if cos.min() <= np.cos(np.deg2rad(_MAX_RAY_ANGLE_DEG)):
+            return None
+        return RangeImage(target, spacing_mm, pixel_spacings)
+
+    def _project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c = points @ self.R_image_sensor.T
+        depth = c[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return c[:, :2] / depth[:, None], depth
+
+    def _pixels(self, uv: np.ndarray) -> np.ndarray:
+        return np.floor((uv - self.lo) / self.pixel).astype(np.int64)
+
+    def violations(
+        self,
+        T_target_source: np.ndarray,
+        source: np.ndarray,
+        source_normals: np.ndarray,
+        depth_tol_mm: float,
+        max_incidence_deg: float = 60.0,
+    ) -> Violations:
+        """Where the target's sensor says the posed source points cannot be (see the module docstring)."""
+        q = se3.apply(T_target_source, source)
+        n = source_normals @ np.asarray(T_target_source)[:3, :3].T
+        rq = np.linalg.norm(q, axis=1)
+        # Faced by the target's sensor no more grazing than max_incidence (a normal that could not be estimated
+        # gives NaN here and takes no part).
+        with np.errstate(invalid="ignore"):
+            facing = np.abs(np.sum(q * n, axis=1)) >= np.cos(np.deg2rad(max_incidence_deg)) * rq
+        uv, depth = self._project(q)
+        ij = self._pixels(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0))
+        h, w = self.shape
+        in_image = (depth > 0) & (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < h) & (ij[:, 1] < w)
+        i, j = np.clip(ij[:, 0], 0, h - 1), np.clip(ij[:, 1], 0, w - 1)
+        r_target = np.where(in_image, self.range_mm[i, j], np.inf)
+        hit = np.isfinite(r_target)
+        in_row = (j >= self.row_lo[i]) & (j <= self.row_hi[i])
+        inside = in_image & in_row & (i >= self.col_lo[j]) & (i <= self.col_hi[j])
+        count = max(len(q), 1)
+        return Violations(
+            free_space=float(np.sum(facing & hit & (rq < r_target - depth_tol_mm)) / count),
+            background=float(np.sum(facing & inside & ~hit) / count),
+            outside=float(np.sum(facing & ~in_image & (depth > 0)) / count),
+        )
+
+
+def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.ndarray, np.ndarray] | None:
+    """(the target's range image, the tested source sample, its normals), cached on the prepared pair; None when the
+    target cannot be a raw scan in its sensor frame."""
+    pixel = config.pixel_spacings
+    # From the whole scan: the returns the stray filter dropped are mostly grazing surfaces, sparse but real, and
+    # without them their pixels read as free space (a right pose lost 0.2 % of its points there). A true stray
+    # only makes its pixel nearer or occupied, which can hide a violation but never invent one.
+    whole = np.vstack([p.target, p.target_strays]) if len(p.target_strays) else p.target
+    image = p.cached_clouds(("range_image", pixel), lambda: RangeImage.for_scan(whole, p.spacing_mm, pixel))
+    if image is None:
+        return None
+    n = config.sample_points
+    # The coarse stage's dense fitness draws the same sample (same key): one draw per pair.
+    sample = p.cached_clouds(("source_sample", n), lambda: random_subset(p.source, n, seed=1))
+    # Normals from the sample itself, over about 3 of its point spacings (it is sparser than the scan).
+    radius = 3.0 * p.spacing_mm * float(np.sqrt(max(len(p.source), 1) / max(len(sample), 1)))
+    normals = p.cached_clouds(("source_sample_normals", n), lambda: estimate_normals(sample, radius, 20))
+    return image, sample, normals
+
+
+def pose_violation(p: Prepared, T_target_source: np.ndarray, config: VisibilityConfig) -> float | None:
+    """Fraction of the source sample the target's sensor says cannot be where this pose puts it, or None when the
+    test does not apply (disabled, or the target is not a raw scan in its sensor frame)."""
+    view = scan_view(p, config) if config.enabled else None
+    if view is None:
+        return None
+    image, sample, normals = view
+    gate = config.depth_spacings * p.spacing_mm
+    return image.violations(T_target_source, sample, normals, gate, config.incidence_deg).total

@@ -1,0 +1,50 @@
+"""Visibility consistency against the target's range image (real generated scans, real Open3D normals)."""
+
+import numpy as np
+import pytest
+
+from registration import se3
+from registration.preprocess import estimate_normals, point_spacing_mm
+from registration.synthetic import make_pair
+from registration.visibility import RangeImage
+
+
+@pytest.fixture(scope="module")
+def scan_pair():
+    p = make_pair(41, family="bracket", n_points=30_000)
+    spacing = point_spacing_mm(p.target)
+    image = RangeImage.for_scan(p.target, spacing)
+    normals = estimate_normals(p.source, 3.0 * spacing, 20)
+    return p, spacing, image, normals
+
+
+def test_the_truth_is_visible_and_a_pose_in_front_of_the_surface_is_not(scan_pair):
+    p, spacing, image, normals = scan_pair
+    assert image is not None, "a generated scan is in its sensor frame"
+    truth = image.violations(p.T_target_source, p.source, normals, 3.0 * spacing)
+    assert truth.total < 0.002
+    # The same pose moved 10 spacings towards the target's sensor: the source floats in the beams' free space.
+    towards = -p.target.mean(axis=0) / np.linalg.norm(p.target.mean(axis=0))
+    closer = se3.make_T(None, 10.0 * spacing * towards) @ p.T_target_source
+    v = image.violations(closer, p.source, normals, 3.0 * spacing)
+    assert v.free_space > 0.3
+
+
+def test_a_pose_beside_the_silhouette_is_background(scan_pair):
+    p, spacing, image, normals = scan_pair
+    extent = np.ptp(p.target, axis=0).max()
+    # Half the part's size sideways (perpendicular to the mean ray): part of it lands where the beams hit nothing.
+    ray = p.target.mean(axis=0) / np.linalg.norm(p.target.mean(axis=0))
+    side = np.cross(ray, [0.0, 0.0, 1.0] if abs(ray[2]) < 0.9 else [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    beside = se3.make_T(None, 0.5 * extent * side) @ p.T_target_source
+    v = image.violations(beside, p.source, normals, 3.0 * spacing)
+    assert v.background + v.outside > 0.1
+
+
+def test_a_cloud_around_the_origin_is_not_a_scan():
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(5000, 3))
+    sphere *= 100.0 / np.linalg.norm(sphere, axis=1, keepdims=True)
+    assert RangeImage.for_scan(sphere, 2.0) is None
+    assert RangeImage.for_scan(sphere + [0.0, 0.0, 1000.0], 2.0) is not None  # the same, 1 m in front of a sensor
