@@ -28,6 +28,8 @@ from registration.coarse.attention import ATTENTIONS
 from registration.coarse.model import load_coarse_model, shipped_weights_path
 from registration.coarse.stage import fine_score
 from registration.coarse.train import SPLIT_SEEDS
+from registration.preprocess import prepare
+from registration.visibility import VisibilityConfig, pose_violation
 
 TEST_SEED = SPLIT_SEEDS["test"]
 
@@ -138,8 +140,12 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
             continue
         fit_est, _ = fine_score(pair.source, pair.target, T)
         fit_gt, _ = fine_score(pair.source, pair.target, pair.T_target_source)
+        # And what the target's sensor says of each (the stage's own test; None if it does not apply).
+        prepared = prepare(pair.source, pair.target, None)
+        vis_est, vis_gt = (pose_violation(prepared, X, VisibilityConfig()) for X in (T, pair.T_target_source))
         misses.append({"pair": k, "family": pair.family, "rot_err_deg": float(err), "flagged": bool(flag),
-                       "dense_fitness": fit_est, "truth_dense_fitness": fit_gt})  # fmt: skip
+                       "dense_fitness": fit_est, "truth_dense_fitness": fit_gt,
+                       "visibility_violation": vis_est, "truth_visibility_violation": vis_gt})  # fmt: skip
     return {
         "flagged_ambiguous": float(np.mean([bool(f) for f in flags])),
         "failures": len(misses),

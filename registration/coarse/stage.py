@@ -397,9 +397,14 @@ def coarse_align(
                     for h in members:
                         h["visibility_violation"] = violation
                 timings["visibility"] = time.perf_counter() - t
-            # A pose the target's sensor rules out does not compete while one it allows remains; when none is allowed
-            # (all finalists slid, or the target is no raw scan) the dense fitness ranks them all.
-            ranked = [h for h in rescored if not _ruled_out(h, config)] or rescored
+            # A pose the target's sensor rules out does not compete while one it allows remains. When it rules out
+            # all of them, the least ruled out competes: on a uniform-SO(3) pump body RANSAC's pose 0.8 deg off (0.5 %)
+            # lost by dense fitness to a principal-frame pose 14 deg off (1.9 %); on 128 table 4 pairs where all were
+            # ruled out (slid poses, one 4.7 deg off) the least ruled out was also the densest.
+            ranked = [h for h in rescored if not _ruled_out(h, config)]
+            if not ranked:
+                least = min(h.get("visibility_violation") or 0.0 for h in rescored)
+                ranked = [h for h in rescored if (h.get("visibility_violation") or 0.0) <= least]
             top_d = max(h["dense_fitness"] for h in ranked)
             # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
             best = min((h for h in ranked if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
