@@ -174,8 +174,9 @@ def review_visibility(
     if violation > config.max_violation:
         fused.extra["review"] = (
             f"the final pose puts {100 * violation:.1f} % of the source where the target's sensor saw through (free "
-            f"space or background; at most {100 * config.max_violation:.1f} % for a right pose): a pose slid along a "
-            "face or flipped, or the target is not a raw scan in its sensor frame (coarse.visibility.enabled: false)"
+            f"space, or beyond the part's silhouette; at most {100 * config.max_violation:.1f} % for a right pose): a "
+            "pose slid along a face or flipped, or the target is not a raw scan in its sensor frame "
+            "(coarse.visibility.enabled: false)"
         )
 
 

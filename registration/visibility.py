@@ -8,7 +8,8 @@ part's silhouette). A near-symmetric wrong pose that overlaps as well as the tru
 source in such places; the truth puts next to none there (at most 0.05 % on 128 table 4 pairs).
 
 Surfaces the target's sensor would see at grazing incidence take no part: a scanner loses those returns (a thin wall
-seen edge-on), so its free space behind them is not evidence.
+seen edge-on), so its free space behind them is not evidence. Holes inside the part's outline are no evidence either
+(a fixture cropped out, a shiny patch): only free space and what lies beyond the silhouette rule a pose out.
 """
 
 from __future__ import annotations
@@ -31,11 +32,12 @@ class VisibilityConfig(Config):
     """The visibility test of a pose against the target's range image."""
 
     # On 128 table 4 pairs the truth put at most 0.05 % of the source where the target's sensor rules it out
-    # (surfaces faced within 60 deg); the near-symmetric wrong poses that out-scored it by dense fitness 0.5-3.5 %.
+    # (surfaces faced within 60 deg), 0.21 % on 10 pairs with 3 regions a view cropped out (fixtures); the
+    # near-symmetric wrong poses that out-scored it by dense fitness 0.5-3.4 %.
     enabled: bool = Field(
         True, description="the target is a raw scan in its sensor frame (scanner at the origin, as scans come off it)"
     )
-    max_violation: float = Field(0.002, ge=0, le=1, description="a pose putting more of the source there is ruled out")
+    max_violation: float = Field(0.003, ge=0, le=1, description="a pose putting more of the source there is ruled out")
     incidence_deg: float = Field(60.0, gt=0, le=90, description="only surfaces faced within this angle are tested")
     depth_spacings: float = Field(3.0, gt=0, description="free space starts this far in front of the target (spacings)")
     pixel_spacings: float = Field(1.5, gt=0, description="range-image pixel (target point spacings at the part)")
@@ -54,7 +56,11 @@ class Violations:
 
     @property
     def total(self) -> float:
-        return self.free_space + self.background + self.outside
+        """What rules a pose out: free space and beyond the silhouette. Not the background inside the outline: a
+        hole there may be an occlusion without a return, a fixture cropped out or a shiny patch, and with 3 such
+        holes (the generator's erasure regions) the truth put 3-8 % of the source in them, where no pose that
+        mattered on 128 table 4 pairs put more than 0.05 %."""
+        return self.free_space + self.outside
 
 
 class RangeImage:
@@ -153,7 +159,7 @@ def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.nda
     target cannot be a raw scan in its sensor frame."""
     pixel = config.pixel_spacings
     # From the whole scan: the returns the stray filter dropped are mostly grazing surfaces, sparse but real, and
-    # without them their pixels read as free space (a right pose lost 0.2 % of its points there). A true stray
+    # without them their pixels read as free space (a right pose put 0.12 % of its points there). A true stray
     # only makes its pixel nearer or occupied, which can hide a violation but never invent one.
     whole = np.vstack([p.target, p.target_strays]) if len(p.target_strays) else p.target
     image = p.cached_clouds(("range_image", pixel), lambda: RangeImage.for_scan(whole, p.spacing_mm, pixel))

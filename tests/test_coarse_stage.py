@@ -7,6 +7,9 @@ import torch
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, CoarseModel, EfficientDCP, NetConfig, coarse_align, global_register
 from registration.synthetic import make_pair
+from registration.visibility import VisibilityConfig
+
+LIMIT = VisibilityConfig().max_violation
 
 
 @pytest.fixture(scope="module")
@@ -214,11 +217,11 @@ def test_a_quarter_turn_that_out_fits_the_truth_is_ruled_out_by_the_target_senso
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
     assert not r.extra["ambiguous"]
-    assert r.extra["visibility_violation"] < 0.002
+    assert r.extra["visibility_violation"] < LIMIT
     hyps = r.extra["hypotheses"]
     rival = max((h for h in hyps if "dense_fitness" in h), key=lambda h: h["dense_fitness"])
     assert rival["dense_fitness"] > max(h.get("dense_fitness", 0) for h in hyps if h["name"] == r.extra["chosen"])
-    assert rival["visibility_violation"] > 0.002
+    assert rival["visibility_violation"] > LIMIT
     # Without the test (a target that is not a raw scan in its sensor frame) the quarter turn wins, flagged.
     off = coarse_align(p.source, p.target, CoarseConfig(visibility={"enabled": False}))
     assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 45.0

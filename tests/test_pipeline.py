@@ -9,6 +9,9 @@ from registration import metrics, se3
 from registration.pipeline import PipelineConfig, load_models, register
 from registration.results import STAGES, RegistrationResult
 from registration.synthetic import ScannerConfig, make_pair, make_part, scan_views
+from registration.visibility import VisibilityConfig
+
+LIMIT = VisibilityConfig().max_violation
 
 
 @pytest.fixture(scope="module")
@@ -42,7 +45,7 @@ def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
     assert _gt_rmse(pair, res.T_target_source) < (0.1 if noise == 0 else 0.2)
     assert se3.is_rigid(res.T_target_source)
     # The target's sensor allows the right pose: no review.
-    assert res.review is None and res.stages["fused"].extra["visibility_violation"] < 0.002
+    assert res.review is None and res.stages["fused"].extra["visibility_violation"] < LIMIT
     w = res.fusion_weights
     assert abs(w["icp"] + w["ndt"] - 1) < 1e-9 and 0 <= w["ndt"] <= 1
     assert "fusion" in res.model_versions and ("coarse" in res.model_versions) == config.coarse.use_network
@@ -141,6 +144,6 @@ def test_a_slid_pose_the_target_sensor_rules_out_is_marked_for_review(config, mo
     # The known miss (README: known failures); when a stage learns to find the truth here, this pair moves to the
     # recovered tests and the review must go away with it.
     assert _gt_rmse(pair, res.T_target_source) > 1.0
-    assert fused.extra["visibility_violation"] > 0.002
+    assert fused.extra["visibility_violation"] > LIMIT
     assert res.review and "sensor saw through" in res.review
     assert res.to_json()["review"] == res.review

@@ -5,8 +5,10 @@ import pytest
 
 from registration import se3
 from registration.preprocess import estimate_normals, point_spacing_mm
-from registration.synthetic import make_pair
-from registration.visibility import RangeImage
+from registration.synthetic import ScannerConfig, make_pair
+from registration.visibility import RangeImage, VisibilityConfig
+
+LIMIT = VisibilityConfig().max_violation
 
 
 @pytest.fixture(scope="module")
@@ -22,7 +24,7 @@ def test_the_truth_is_visible_and_a_pose_in_front_of_the_surface_is_not(scan_pai
     p, spacing, image, normals = scan_pair
     assert image is not None, "a generated scan is in its sensor frame"
     truth = image.violations(p.T_target_source, p.source, normals, 3.0 * spacing)
-    assert truth.total < 0.002
+    assert truth.total < LIMIT
     # The same pose moved 10 spacings towards the target's sensor: the source floats in the beams' free space.
     towards = -p.target.mean(axis=0) / np.linalg.norm(p.target.mean(axis=0))
     closer = se3.make_T(None, 10.0 * spacing * towards) @ p.T_target_source
@@ -48,3 +50,14 @@ def test_a_cloud_around_the_origin_is_not_a_scan():
     sphere *= 100.0 / np.linalg.norm(sphere, axis=1, keepdims=True)
     assert RangeImage.for_scan(sphere, 2.0) is None
     assert RangeImage.for_scan(sphere + [0.0, 0.0, 1000.0], 2.0) is not None  # the same, 1 m in front of a sensor
+
+
+def test_holes_in_the_target_do_not_rule_the_truth_out():
+    # Three regions of the view cropped out (fixtures): no returns there, but nothing seen through them either. The
+    # truth's source points in the holes are background inside the outline, which does not count.
+    p = make_pair(70_004, n_points=60_000, noise_mm=0.1, scanner=ScannerConfig(erasure_regions=3))
+    spacing = point_spacing_mm(p.target)
+    image = RangeImage.for_scan(p.target, spacing)
+    v = image.violations(p.T_target_source, p.source, estimate_normals(p.source, 3.0 * spacing, 20), 3.0 * spacing)
+    assert v.background > 0.01, "the holes are there"
+    assert v.total < LIMIT

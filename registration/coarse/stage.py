@@ -76,7 +76,7 @@ class CoarseConfig(Config):
     )
     fine_factor: float = Field(2.5, ge=1, description="finer re-scoring voxel = verification voxel / this (1 = off)")
     # Raw scans come off the scanner in its frame: a finalist that puts source points where the target's beams went
-    # through (free space) or hit nothing (background) is wrong, however well it overlaps.
+    # through (free space) or hit nothing (beyond the part's silhouette) is wrong, however well it overlaps.
     visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
 
 
