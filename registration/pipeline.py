@@ -163,8 +163,8 @@ def review_visibility(
 ) -> None:
     """Test the final pose against the target's range image: `fused.extra` gets `visibility_violation` and, where
     the target's sensor rules the pose out, a `review` note. The coarse stage's scores could not tell that pose
-    from the truth (a gearbox housing slid 6 mm along its faces put 8 % of its points in the target's free space),
-    so the pair is registered and marked for a person's look, not failed."""
+    from the truth (a gearbox housing slid 6 mm along its faces: 2.7 % of its points in the target's free space), so
+    the pair is registered and marked for a person's look, not failed."""
     if not target_is_scan or not fused.converged:
         return
     violation = pose_violation(prepared, fused.T_target_source, config)
