@@ -211,6 +211,11 @@ class Prepared:
             self._clouds[key] = make()
         return self._clouds[key]
 
+    def source_sample(self, n: int) -> np.ndarray:
+        """A fixed random subset of the source (n points), drawn once per pair: every pose scored on it (the coarse
+        stage's dense fitness, the visibility test) sees the same points."""
+        return self.cached_clouds(("source_sample", n), lambda: random_subset(self.source, n, seed=1))
+
     def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
         """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""
         key = (which, round(voxel, 9))

@@ -21,7 +21,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, estimate_normals, random_subset
+from registration.preprocess import Prepared, estimate_normals
 
 # Beyond this angle from the mean ray the gnomonic projection stretches without bound; a raw scan's field of view is
 # far narrower, so a cloud reaching it is not in a sensor frame (a CAD model sampled, a merged or world-frame cloud).
@@ -161,13 +161,14 @@ def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.nda
     # From the whole scan: the returns the stray filter dropped are mostly grazing surfaces, sparse but real, and
     # without them their pixels read as free space (a right pose put 0.12 % of its points there). A true stray
     # only makes its pixel nearer or occupied, which can hide a violation but never invent one.
-    whole = np.vstack([p.target, p.target_strays]) if len(p.target_strays) else p.target
-    image = p.cached_clouds(("range_image", pixel), lambda: RangeImage.for_scan(whole, p.spacing_mm, pixel))
+    image = p.cached_clouds(
+        ("range_image", pixel),
+        lambda: RangeImage.for_scan(np.vstack([p.target, p.target_strays]), p.spacing_mm, pixel),
+    )
     if image is None:
         return None
     n = config.sample_points
-    # The coarse stage's dense fitness draws the same sample (same key): one draw per pair.
-    sample = p.cached_clouds(("source_sample", n), lambda: random_subset(p.source, n, seed=1))
+    sample = p.source_sample(n)  # the coarse stage's dense fitness scores the same points
     # Normals from the sample itself, over about 3 of its point spacings (it is sparser than the scan).
     radius = 3.0 * p.spacing_mm * float(np.sqrt(max(len(p.source), 1) / max(len(sample), 1)))
     normals = p.cached_clouds(("source_sample_normals", n), lambda: estimate_normals(sample, radius, 20))

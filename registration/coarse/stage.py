@@ -16,7 +16,7 @@ from registration.coarse.fallback import FallbackConfig, global_register, pair_v
 from registration.coarse.model import CoarseModel, load_coarse_model
 from registration.config import Config
 from registration.icp import ICPConfig, align_prepared
-from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare, random_subset
+from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare
 from registration.results import StageResult
 from registration.visibility import VisibilityConfig, pose_violation
 
@@ -175,8 +175,7 @@ def _dense_fitness(p: Prepared, T_target_source: np.ndarray, gate_mm: float, n_p
     symmetric wrong pose loses the points its mismatched holes, bosses and edges leave unpaired, which voxel
     centroids at a few spacings blur over."""
     index = p.cached_clouds(("target_knn",), lambda: knn_index(p.target))
-    # The same sample for every pose scored (one draw from 200k points, not one per finalist).
-    sample = p.cached_clouds(("source_sample", n_points), lambda: random_subset(p.source, n_points, seed=1))
+    sample = p.source_sample(n_points)  # one draw per pair, not one per finalist
     _, d2 = nearest(index, se3.apply(T_target_source, sample))
     return float(np.mean(d2[:, 0] <= gate_mm**2))
 
