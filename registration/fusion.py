@@ -26,7 +26,7 @@ from pydantic import Field
 
 from registration import metrics, se3
 from registration.config import Config
-from registration.icp import polish_point_to_plane
+from registration.icp import polish_point_to_plane, symmetric_polish
 from registration.preprocess import knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
@@ -130,6 +130,16 @@ class FusionConfig(Config):
     )
     polish_max_associations: int = Field(
         3, ge=1, description="nearest-neighbour associations per polish gate (each solved to its minimum)"
+    )
+    # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
+    # midpoint, about twice the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
+    polish_symmetric: bool = Field(
+        False, description="polish both ways (source on target, target on source) and keep their geodesic midpoint"
+    )
+    # Where the channels disagree by mm the two directions can end in different basins (a noisy pair from 1.9 mm apart:
+    # forward 0.02 mm GT, the midpoint 0.19): then the midpoint is no better estimate than either, keep the forward.
+    polish_symmetric_max_split_spacings: float = Field(
+        0.1, gt=0, description="directions further apart than this (RMS, target point spacings): keep the forward one"
     )
     # The polish is the full-resolution point-to-plane minimum over every point; the check scores a 12k-point sample
     # on 8-neighbour planes, noise-limited at a micrometre or two and blind to slides along flat parts, so it is a
@@ -854,13 +864,27 @@ def _polish(
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
     spacing = point_spacing_mm(np.asarray(target), extent)
-    gates = _refine_gates(disagreement, spacing, config, len(channels))
     # The surface's kNN index is the whole target's unless the target was past max_target_points.
     index = surface.index if len(surface.points) == len(target) else None
-    T_pol = polish_point_to_plane(
-        source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
-        target_index=index,
-    )  # fmt: skip
+    if config.polish_symmetric:
+        # The gates in full: a first gate of 3x a few-um disagreement (half a spacing) left noisy pairs near the start.
+        gates = list(config.polish_gates_spacings)
+        T_pol, T_fwd, T_rev = symmetric_polish(
+            source, target, T, point_spacing_mm(np.asarray(source)), spacing, gates_spacings=tuple(gates),
+            max_associations=config.polish_max_associations, target_index=index,
+        )  # fmt: skip
+        split = metrics.gt_point_rmse_mm(check, T_fwd, T_rev)
+        kept_midpoint = bool(split <= config.polish_symmetric_max_split_spacings * spacing)
+        symmetric = {"split_mm": split, "kept_midpoint": kept_midpoint}
+        if not kept_midpoint:
+            T_pol = T_fwd
+    else:
+        symmetric = None
+        gates = _refine_gates(disagreement, spacing, config, len(channels))
+        T_pol = polish_point_to_plane(
+            source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
+            target_index=index,
+        )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.
     moved = metrics.gt_point_rmse_mm(check, T_pol, T) if se3.is_rigid(T_pol, 1e-4) else float("inf")
@@ -868,6 +892,8 @@ def _polish(
     kept = bool(np.isfinite(moved) and scores["polished"] <= limit)
     info = {"ran": True, "kept": kept, "disagreement_mm": disagreement, "scores_mm": scores, "moved_mm": moved,
             "gates_spacings": gates, "seconds": time.perf_counter() - t0}  # fmt: skip
+    if symmetric is not None:
+        info["symmetric"] = symmetric
     return (T_pol if kept else T), info
 
 

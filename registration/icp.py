@@ -439,6 +439,42 @@ def polish_point_to_plane(
     return T
 
 
+def symmetric_polish(
+    source: np.ndarray,
+    target: np.ndarray,
+    T_target_source: np.ndarray,
+    source_spacing_mm: float,
+    target_spacing_mm: float,
+    gates_spacings: tuple[float, ...] = (1.5, 0.5),
+    max_associations: int = 3,
+    target_index: o3d.core.nns.NearestNeighborSearch | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(midpoint, forward, reverse): the full-resolution point-to-plane minimum of the source on the target's planes,
+    that of the target on the source's planes (inverted), and their geodesic midpoint, the two run in two threads.
+
+    One direction's minimum carries the bias of the planes it fits to one cloud (its noise and sampling tilt them,
+    its edges pull what lies past them); the other direction's planes come from the other cloud, so much of that
+    bias changes sign between them. Measured on 77 table 4 pairs at 200k points whose channels both landed within
+    0.05 mm: GT point RMSE median 0.0005 mm clean and 0.0022 noisy for the midpoint, against 0.0013 / 0.0024 forward
+    alone and 0.0012 / 0.0042 for the fusion's pick; at least as good as the better channel (within 1 um) on 74 of 77
+    (forward alone 67, the pick 69). The cost is both clouds' normals and their nearest-neighbour queries.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    T = np.asarray(T_target_source, dtype=np.float64)
+    with ThreadPoolExecutor(2, thread_name_prefix="symmetric-polish") as pool:
+        fwd = pool.submit(
+            polish_point_to_plane, source, target, T, target_spacing_mm, gates_spacings=gates_spacings,
+            max_associations=max_associations, target_index=target_index,
+        )  # fmt: skip
+        rev = pool.submit(
+            polish_point_to_plane, target, source, se3.invert(T), source_spacing_mm, gates_spacings=gates_spacings,
+            max_associations=max_associations,
+        )  # fmt: skip
+        T_fwd, T_rev = fwd.result(), se3.invert(rev.result())
+    return se3.interpolate(T_fwd, T_rev, 0.5), T_fwd, T_rev
+
+
 def _point_to_plane_fixed(p: np.ndarray, y: np.ndarray, n: np.ndarray, T: np.ndarray, steps: int) -> np.ndarray:
     """Gauss-Newton on fixed correspondences p -> (y, n): min sum (n . (T p - y))^2, linearized about their centroid
     (rotation about the centroid decouples it from translation: a well-conditioned 6x6 system)."""

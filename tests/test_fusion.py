@@ -26,7 +26,7 @@ from registration.fusion import (
     train_fusion,
     triple_pair_settings,
 )
-from registration.icp import polish_point_to_plane
+from registration.icp import polish_point_to_plane, symmetric_polish
 from registration.preprocess import estimate_normals, knn_index, normals_at, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
@@ -197,6 +197,27 @@ def test_polish_pulls_a_slid_pose_back_to_the_truth(views):
     assert metrics.gt_point_rmse_mm(source, T0, T_gt) > 0.5
     assert metrics.gt_point_rmse_mm(source, T, T_gt) < 0.02
     assert se3.is_rigid(T)
+
+
+def test_symmetric_polish_is_the_midpoint_of_both_directions_and_pulls_a_slid_pose_back(views):
+    source, target, T_gt = views
+    T0 = se3.make_T(se3.rot_z(0.05), [0.6, 0.0, 0.0]) @ T_gt
+    T_mid, T_fwd, T_rev = symmetric_polish(source, target, T0, point_spacing_mm(source), point_spacing_mm(target))
+    err = {k: metrics.gt_point_rmse_mm(source, T, T_gt) for k, T in (("mid", T_mid), ("fwd", T_fwd), ("rev", T_rev))}
+    assert max(err.values()) < 0.02, err
+    assert err["mid"] <= max(err["fwd"], err["rev"]) + 1e-9
+    np.testing.assert_allclose(T_mid, se3.interpolate(T_fwd, T_rev, 0.5), atol=1e-12)
+    # The forward half is the one-way polish itself.
+    np.testing.assert_allclose(T_fwd, polish_point_to_plane(source, target, T0, point_spacing_mm(target)), atol=1e-9)
+    config = FusionConfig(use_model=False, polish="always", polish_symmetric=True, polish_min_points=1000)
+    fused = fuse_transforms(source, target, _stage("icp", T0), _stage("ndt", T0), config)
+    assert fused.extra["polish"]["kept"] and fused.extra["polish"]["symmetric"]["kept_midpoint"]
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.02
+    # Directions further apart than the allowed split: the forward minimum, as the one-way polish gives.
+    split = config.model_copy(update={"polish_symmetric_max_split_spacings": 1e-9})
+    one_way = fuse_transforms(source, target, _stage("icp", T0), _stage("ndt", T0), split)
+    assert not one_way.extra["polish"]["symmetric"]["kept_midpoint"]
+    np.testing.assert_allclose(one_way.T_target_source, T_fwd, atol=1e-9)
 
 
 def test_auto_polish_runs_only_when_the_channels_disagree_and_never_scores_worse(views):
