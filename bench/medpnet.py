@@ -272,8 +272,10 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         ablation[cond] = abl
         per_pair[cond] = {m: r for m, r in rows.items() if r}
 
-    timing = _end_to_end(config, models, n=1 if quick else 2)
-    timing_accuracy = _end_to_end(config.model_copy(update={"fusion": accuracy_fusion}), models, n=1 if quick else 2)
+    timing = _end_to_end(config, models, n=1 if quick else 2, repeats=1 if quick else E2E_REPEATS)
+    timing_accuracy = _end_to_end(
+        config.model_copy(update={"fusion": accuracy_fusion}), models, n=1 if quick else 2, repeats=1, peer=False
+    )
     all_abl = [a for rows in ablation.values() for a in rows]
     fused_ge = float(np.mean([a["fused_ge_better"] for a in all_abl]))
     fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))
@@ -372,23 +374,49 @@ def _accuracy_setting(ablation: dict) -> dict:
     return out
 
 
-def _end_to_end(config, models, n: int) -> dict:
-    """Whole-pipeline seconds on 200k-point pairs with the models loaded (the issue's 2 s target)."""
+E2E_REPEATS = 3
+
+
+def _end_to_end(config, models, n: int, repeats: int = E2E_REPEATS, peer: bool = True) -> dict:
+    """Whole-pipeline seconds on 200k-point pairs with the models loaded (the issue's 2 s target).
+
+    This VM's speed drifts by a third within minutes (one pair: 1.5 to 2.1 s on the same code in one minute), so
+    each pair runs `repeats` times after a warm-up and counts by its median, and the peer runs on the same pair
+    between the repeats: `peer_over_medpnet` is the ratio the drift does not move.
+    """
     from registration.pipeline import register
 
     rows = []
     for i in range(n):
         pair = _pairs(1, 0.1, 200_000, seed0=90_000 + i)[0]
-        res, s = _timed(lambda: register(pair.source, pair.target, config, models))  # noqa: B023
-        rows.append(
-            {
-                **_errors(pair, res.T_target_source),
-                "seconds": s,
-                "stage_seconds": {k: v.seconds for k, v in res.stages.items()},
-                "points": [len(pair.source), len(pair.target)],
-            }
-        )
-    return {"pairs": rows, "seconds_mean": float(np.mean([r["seconds"] for r in rows]))}
+        if i == 0:
+            register(pair.source, pair.target, config, models)  # warm-up: first-call allocations, thread pools
+        runs, peer_runs = [], []
+        for _ in range(repeats):
+            res, s = _timed(lambda: register(pair.source, pair.target, config, models))  # noqa: B023
+            runs.append(s)
+            if peer:
+                peer_runs.append(_timed(lambda: open3d_fpfh_ransac_icp(pair.source, pair.target))[1])  # noqa: B023
+        row = {
+            **_errors(pair, res.T_target_source),
+            "seconds": float(np.median(runs)),
+            "seconds_runs": runs,
+            "stage_seconds": {k: v.seconds for k, v in res.stages.items()},
+            "points": [len(pair.source), len(pair.target)],
+        }
+        if peer:
+            row["peer_seconds"] = float(np.median(peer_runs))
+        rows.append(row)
+    out = {
+        "repeats": repeats,
+        "pairs": rows,
+        "seconds_mean": float(np.mean([r["seconds"] for r in rows])),
+        "seconds_all_runs_max": float(max(max(r["seconds_runs"]) for r in rows)),
+    }
+    if peer:
+        out["peer_seconds_mean"] = float(np.mean([r["peer_seconds"] for r in rows]))
+        out["peer_over_medpnet"] = out["peer_seconds_mean"] / out["seconds_mean"]
+    return out
 
 
 def _cpus() -> int:
