@@ -23,6 +23,7 @@ import open3d as o3d
 
 from bench.common import write_results
 from registration import metrics, se3
+from registration.fusion import ACCURACY_SETTING
 
 RECALL_ROT_DEG = 1.0
 RECALL_RMSE_MM = 1.0
@@ -30,8 +31,8 @@ ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better
 # The fusion's accuracy setting, measured beside the default on the same channels: the symmetric polish on every
 # dense pair (FusionConfig.polish_symmetric, polish_trigger_mm 0). The default polishes one way, only where the
 # channels disagree by more than 0.05 mm: that keeps the 2 s budget, the symmetric polish costs ~2 s more a pair.
-ACCURACY_POLISH_TRIGGER_MM = 0.0
-ACCURACY_FUSION = {"polish_trigger_mm": ACCURACY_POLISH_TRIGGER_MM, "polish_symmetric": True}
+ACCURACY_FUSION = ACCURACY_SETTING  # `medpnet register --accuracy`
+ACCURACY_POLISH_TRIGGER_MM = ACCURACY_FUSION["polish_trigger_mm"]
 METHODS = ("dcp_v2", "efficient_dcp", "icp", "ndt", "mdr", "medpnet", "open3d_fpfh_ransac_icp")
 
 

@@ -56,6 +56,11 @@ FEATURE_NAMES = (
 )
 
 
+# The accuracy setting (`medpnet register --accuracy`; `bench medpnet` measures it beside the default): the symmetric
+# polish on every dense pair, about half the default's GT error for ~2 s more a 200k pair.
+ACCURACY_SETTING = {"polish_trigger_mm": 0.0, "polish_symmetric": True}
+
+
 class FusionConfig(Config):
     """The fusion MLP, its training, and the epsilon filter."""
 

@@ -78,6 +78,21 @@ def test_config_file_from_config_dump_is_used(pair_files, tmp_path):
     assert "fusion" not in data["model_versions"]
 
 
+def test_accuracy_flag_runs_the_symmetric_polish(tmp_path):
+    # Dense enough for the polish (polish_min_points, 50k); the default leaves a pair whose channels agree unpolished.
+    p = make_pair(23, n_points=60_000, max_rotation_deg=30.0)
+    src, tgt = tmp_path / "s.npy", tmp_path / "t.npy"
+    np.save(src, p.source)
+    np.save(tgt, p.target)
+    out = tmp_path / "r.json"
+    r = _invoke(src, tgt, "--accuracy", "--out", out)
+    assert r.exit_code == 0, r.output
+    data = json.loads(out.read_text())
+    polish = data["stages"]["fused"]["extra"]["polish"]
+    assert polish["ran"] and "symmetric" in polish and "symmetric, directions" in r.output
+    assert metrics.gt_point_rmse_mm(p.source, np.array(data["T_target_source"]), p.T_target_source) < 0.05
+
+
 def _bad_files(tmp_path, good_target):
     """Every kind of bad source file, each with the phrase its error must contain."""
     corrupt = tmp_path / "corrupt.ply"

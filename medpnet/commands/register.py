@@ -84,6 +84,10 @@ def _summary(name: str, result) -> str:
         scores = ", ".join(f"{k} {v:.4f}" for k, v in extra["channel_scores_mm"].items())
         pol = extra.get("polish", {})
         polish = "kept" if pol.get("kept") else ("not kept" if pol.get("ran") else "not run")
+        if "symmetric" in pol:
+            sym = pol["symmetric"]
+            polish += f" (symmetric, directions {1000 * sym['split_mm']:.1f} um apart"
+            polish += ")" if sym["kept_midpoint"] else ": apart, the forward one)"
         ref = extra.get("referee", {})
         referee = f"picked {ref['picked']}" if ref.get("ran") else "not run"
         lines.append(
@@ -94,13 +98,20 @@ def _summary(name: str, result) -> str:
     return "\n".join(lines)
 
 
-def _settings(config_path: Path | None):
+def _settings(config_path: Path | None, accuracy: bool = False):
+    """The settings from the file (and the environment); `accuracy`: the fusion's accuracy setting on top."""
     from medpnet.settings import load_settings
+    from registration.fusion import ACCURACY_SETTING
 
     try:
-        return load_settings(config_path)
+        settings = load_settings(config_path)
     except Exception as e:  # YAML syntax, validation, missing file: one line naming the file
         raise _Fail(f"{config_path}: bad config ({' '.join(str(e).split())[:400]})", EXIT_USAGE) from None
+    if accuracy:
+        pipeline = settings.pipeline
+        fusion = pipeline.fusion.model_copy(update=ACCURACY_SETTING)
+        settings = settings.model_copy(update={"pipeline": pipeline.model_copy(update={"fusion": fusion})})
+    return settings
 
 
 def _models(pipeline_config):
@@ -173,10 +184,13 @@ def register_command(
     pairs: Path | None = typer.Option(None, "--pairs", help='JSON list of {"id", "source", "target"}.'),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
+    accuracy: bool = typer.Option(
+        False, "--accuracy", help="Symmetric full-resolution polish on every dense pair: ~half the error, ~2 s more."
+    ),
 ):
     """Register SOURCE to TARGET (coarse -> ICP || NDT -> fusion) and print the transform that maps source to target."""
     try:
-        code = _main(source, target, out, config, archive, pairs, quiet, debug)
+        code = _main(source, target, out, config, archive, pairs, quiet, debug, accuracy)
     except _Fail as e:
         if debug:
             raise
@@ -193,7 +207,7 @@ def register_command(
         raise typer.Exit(code)
 
 
-def _main(source, target, out, config, archive, pairs, quiet, debug) -> int:
+def _main(source, target, out, config, archive, pairs, quiet, debug, accuracy=False) -> int:
     if pairs is not None:
         if source is not None or target is not None:
             raise _Fail("give either SOURCE TARGET or --pairs, not both", EXIT_USAGE)
@@ -201,10 +215,10 @@ def _main(source, target, out, config, archive, pairs, quiet, debug) -> int:
             raise _Fail("--pairs needs --out FILE.json", EXIT_USAGE)
         if archive is not None:
             raise _Fail("--archive is for one pair; the nightly flow archives batches", EXIT_USAGE)
-        return _run_pairs(pairs, out, _settings(config), quiet, debug)
+        return _run_pairs(pairs, out, _settings(config, accuracy), quiet, debug)
     if source is None or target is None:
         raise _Fail("give SOURCE and TARGET (or --pairs FILE.json)", EXIT_USAGE)
-    settings = _settings(config)
+    settings = _settings(config, accuracy)
     inputs = _read_inputs(source, target)  # before loading models: a bad file fails in milliseconds
     models = _models(settings.pipeline)
     result, src_pts, tgt_pts = _register_files(source, target, settings.pipeline, models, inputs)
