@@ -137,7 +137,7 @@ class FusionConfig(Config):
         3, ge=1, description="nearest-neighbour associations per polish gate (each solved to its minimum)"
     )
     # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
-    # midpoint, about twice the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
+    # midpoint, about 2.5x the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
     polish_symmetric: bool = Field(
         False, description="polish both ways (source on target, target on source) and keep their geodesic midpoint"
     )

@@ -450,28 +450,27 @@ def symmetric_polish(
     target_index: o3d.core.nns.NearestNeighborSearch | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(midpoint, forward, reverse): the full-resolution point-to-plane minimum of the source on the target's planes,
-    that of the target on the source's planes (inverted), and their geodesic midpoint, the two run in two threads.
+    that of the target on the source's planes (inverted), and their geodesic midpoint.
 
     One direction's minimum carries the bias of the planes it fits to one cloud (its noise and sampling tilt them,
     its edges pull what lies past them); the other direction's planes come from the other cloud, so much of that
     bias changes sign between them. Measured on 77 table 4 pairs at 200k points whose channels both landed within
     0.05 mm: GT point RMSE median 0.0005 mm clean and 0.0022 noisy for the midpoint, against 0.0013 / 0.0024 forward
     alone and 0.0012 / 0.0042 for the fusion's pick; at least as good as the better channel (within 1 um) on 74 of 77
-    (forward alone 67, the pick 69). The cost is both clouds' normals and their nearest-neighbour queries.
+    (forward alone 67, the pick 69). The cost is both clouds' normals and their nearest-neighbour queries, about 2.5x
+    the one-way polish. The two directions run one after the other: in two threads they took as long (3.4-3.9 s
+    against 3.7 s on a 200k pair, with OMP_NUM_THREADS=1 too), Open3D's calls overlapping little.
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     T = np.asarray(T_target_source, dtype=np.float64)
-    with ThreadPoolExecutor(2, thread_name_prefix="symmetric-polish") as pool:
-        fwd = pool.submit(
-            polish_point_to_plane, source, target, T, target_spacing_mm, gates_spacings=gates_spacings,
-            max_associations=max_associations, target_index=target_index,
-        )  # fmt: skip
-        rev = pool.submit(
-            polish_point_to_plane, target, source, se3.invert(T), source_spacing_mm, gates_spacings=gates_spacings,
-            max_associations=max_associations,
-        )  # fmt: skip
-        T_fwd, T_rev = fwd.result(), se3.invert(rev.result())
+    T_fwd = polish_point_to_plane(
+        source, target, T, target_spacing_mm, gates_spacings=gates_spacings, max_associations=max_associations,
+        target_index=target_index,
+    )  # fmt: skip
+    T_source_target = polish_point_to_plane(
+        target, source, se3.invert(T), source_spacing_mm, gates_spacings=gates_spacings,
+        max_associations=max_associations,
+    )  # fmt: skip
+    T_rev = se3.invert(T_source_target)
     return se3.interpolate(T_fwd, T_rev, 0.5), T_fwd, T_rev
 
 
