@@ -69,6 +69,24 @@ def test_scan_registers_to_its_cad_mesh(config, models):
     assert metrics.gt_point_rmse_mm(view.points, res.T_target_source, T_gt) < 0.1
 
 
+def test_accuracy_setting_polishes_a_scan_one_way_against_its_cad_mesh(config, models):
+    from registration.fusion import ACCURACY_SETTING
+
+    part = make_part("pump_body", seed=6)
+    rng = np.random.default_rng(6)
+    view = scan_views(part, 1, ScannerConfig(n_points=60_000, noise_mm=0.1), rng)[0]
+    T_gt = view.T_world_sensor
+    prior = se3.make_T(se3.rotation_about_axis([1, 2, 3], 3.0), [3.0, -3.0, 3.0]) @ T_gt
+    cfg = config.model_copy(
+        update={"mesh_max_points": 60_000, "fusion": config.fusion.model_copy(update=ACCURACY_SETTING)}
+    )
+    res = register(view.points, part, cfg, models, prior_T_target_source=prior)
+    polish = res.stages["fused"].extra["polish"]
+    # The model's sample is exact: the scan on its planes, not the model on the scan's noisy ones.
+    assert polish["ran"] and "symmetric" not in polish
+    assert metrics.gt_point_rmse_mm(view.points, res.T_target_source, T_gt) < 0.05
+
+
 @pytest.mark.parametrize(
     "which,cloud,match",
     [
