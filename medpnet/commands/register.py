@@ -87,7 +87,7 @@ def _summary(name: str, result) -> str:
         if "symmetric" in pol:
             sym = pol["symmetric"]
             polish += f" (symmetric, directions {1000 * sym['split_mm']:.1f} um apart"
-            polish += ")" if sym["kept_midpoint"] else ": apart, the forward one)"
+            polish += ")" if sym["kept_midpoint"] else ", too far: the forward one)"
         ref = extra.get("referee", {})
         referee = f"picked {ref['picked']}" if ref.get("ran") else "not run"
         lines.append(
