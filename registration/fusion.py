@@ -854,8 +854,9 @@ def _referee(
 
 
 def _polish(
-    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent
-):
+    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent,
+    both_ways: bool = False,
+):  # fmt: skip
     """(T, info): the full-resolution polish of T when asked (or when the channels disagree), if it scores lower.
 
     "Scores lower" within polish_tolerance: the polish is the better estimate, the check only guards against a bad one.
@@ -871,7 +872,7 @@ def _polish(
     spacing = point_spacing_mm(np.asarray(target), extent)
     # The surface's kNN index is the whole target's unless the target was past max_target_points.
     index = surface.index if len(surface.points) == len(target) else None
-    if config.polish_symmetric:
+    if both_ways:
         # The gates in full: a first gate of 3x a few-um disagreement (half a spacing) left noisy pairs near the start.
         gates = list(config.polish_gates_spacings)
         T_pol, T_fwd, T_rev = symmetric_polish(
@@ -910,10 +911,12 @@ def fuse_transforms(
     config: FusionConfig | None = None,
     model: FusionModel | None = None,
     surface: ResidualSurface | None = None,
+    target_is_scan: bool = True,
 ) -> StageResult:
     """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter.
 
     `surface` (from `residual_surface(target, config)`) may be built ahead, e.g. while a channel still runs.
+    `target_is_scan` False (a CAD model's sample): the polish runs one way whatever `config.polish_symmetric` says.
     """
     t0 = time.perf_counter()
     config = config or FusionConfig()
@@ -955,7 +958,11 @@ def fuse_transforms(
     extent = robust_extent_mm(np.asarray(target))
     disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
     T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement, extent)
-    T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement, extent)
+    # A CAD model's sample is exact, so the scan on the model's planes is the unbiased direction and the model on the
+    # scan's noisy planes only adds that noise's bias: on four 200k-point scans against their meshes the one-way
+    # polish ended 0.0010-0.0020 mm from the truth, the symmetric one 0.0012-0.0035.
+    both_ways = config.polish_symmetric and target_is_scan
+    T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement, extent, both_ways)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(

@@ -227,13 +227,9 @@ def register(
             source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
             parallel=False, prepared=prepared,
         )  # fmt: skip
-    fusion_config = config.fusion
-    if not target_is_scan and fusion_config.polish_symmetric:
-        # A CAD model's sample is exact, so the scan on the model's planes is the unbiased direction and the model on
-        # the scan's noisy planes only adds that noise's bias: on four 200k-point scans against their meshes the
-        # one-way polish ended 0.0010-0.0020 mm from the truth, the symmetric one 0.0012-0.0035.
-        fusion_config = fusion_config.model_copy(update={"polish_symmetric": False})
-    fused = fuse_transforms(source, target, icp, ndt, fusion_config, model=models.fusion, surface=surface)
+    fused = fuse_transforms(
+        source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan
+    )
     review_visibility(prepared, fused, config.coarse.visibility, target_is_scan)
 
     error = None
