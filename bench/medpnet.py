@@ -28,11 +28,9 @@ from registration.fusion import ACCURACY_SETTING
 RECALL_ROT_DEG = 1.0
 RECALL_RMSE_MM = 1.0
 ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better channel
-# The fusion's accuracy setting, measured beside the default on the same channels: the symmetric polish on every
-# dense pair (FusionConfig.polish_symmetric, polish_trigger_mm 0). The default polishes one way, only where the
-# channels disagree by more than 0.05 mm: that keeps the 2 s budget, the symmetric polish costs ~2 s more a pair.
-ACCURACY_FUSION = ACCURACY_SETTING  # `medpnet register --accuracy`
-ACCURACY_POLISH_TRIGGER_MM = ACCURACY_FUSION["polish_trigger_mm"]
+# The fusion's accuracy setting (registration.fusion.ACCURACY_SETTING, `medpnet register --accuracy`: the symmetric
+# polish on every dense pair) is measured beside the default on the same channels. The default polishes one way, only
+# where the channels disagree by more than 0.05 mm: that keeps the 2 s budget, the symmetric polish costs ~2 s more.
 METHODS = ("dcp_v2", "efficient_dcp", "icp", "ndt", "mdr", "medpnet", "open3d_fpfh_ransac_icp")
 
 
@@ -208,7 +206,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
     n_points = n_points or (8000 if quick else 200_000)
     config = PipelineConfig()
-    accuracy_fusion = config.fusion.model_copy(update=ACCURACY_FUSION)
+    accuracy_fusion = config.fusion.model_copy(update=ACCURACY_SETTING)
     models, load_s = _timed(lambda: load_models(config))
     dcp_v2 = _dcp_v2_model()
     if dcp_v2 is not None:
@@ -353,13 +351,13 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
 
 
 def _accuracy_setting(ablation: dict) -> dict:
-    """The fusion with ACCURACY_FUSION (the symmetric polish) on the same channels: ablation, accuracy, cost."""
+    """The fusion with ACCURACY_SETTING on the same channels: ablation, accuracy, cost."""
     rows = [a["accuracy_setting"] for r in ablation.values() for a in r]
     # Fusion seconds over the default's on the same pair: what the setting adds to each pair end to end.
     added = [a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows]
     out = {
-        "polish_trigger_mm": ACCURACY_POLISH_TRIGGER_MM,
-        "fusion": ACCURACY_FUSION,
+        "polish_trigger_mm": ACCURACY_SETTING["polish_trigger_mm"],
+        "fusion": ACCURACY_SETTING,
         "fused_ge_better_fraction": float(np.mean([a["fused_ge_better"] for a in rows])),
         "polished_fraction": float(np.mean([a["polished"] for a in rows])),
         "added_seconds_mean": float(np.mean(added)),
