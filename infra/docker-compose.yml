@@ -1,4 +1,5 @@
 # Prefect server on PostgreSQL, a Ray head and a Ray worker, and `medpnet serve` running the deployments.
+# export RAY_AUTH_TOKEN=$(openssl rand -hex 32)   # the Ray cluster's token (Ray 2.61 requires one), once
 # docker compose -f infra/docker-compose.yml up --build ; the UI is then at http://localhost:4200
 # Scale workers: docker compose -f infra/docker-compose.yml up --scale ray-worker=4
 name: medpnet
@@ -14,6 +15,9 @@ x-medpnet: &medpnet
     PREFECT_API_URL: http://prefect-server:4200/api
     PREFECT_SERVER_ANALYTICS_ENABLED: "false"
     MEDPNET_WORKDIR: /data
+    # Ray 2.61 runs a cluster with token authentication: every node and driver holds the same token.
+    RAY_AUTH_MODE: token
+    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?export RAY_AUTH_TOKEN first (the output of openssl rand -hex 32)}
 
 services:
   postgres:

@@ -9,6 +9,12 @@ metadata:
     app: medpnet
 spec:
   rayVersion: "2.61.0"
+  # Token authentication (Ray 2.61 requires it; KubeRay >= 1.6 sets RAY_AUTH_MODE and RAY_AUTH_TOKEN in every Ray
+  # container from this Secret, key auth_token). The driver outside the cluster (`medpnet serve`) takes the same
+  # token: kubectl create secret generic medpnet-ray-token --from-literal=auth_token="$RAY_AUTH_TOKEN"
+  authOptions:
+    mode: token
+    secretName: medpnet-ray-token
   enableInTreeAutoscaling: true
   headGroupSpec:
     rayStartParams:

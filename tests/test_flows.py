@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -70,6 +71,10 @@ class Stack:
         self.api_url = ""
         self.ray_address = ""
         self.worker: subprocess.Popen | None = None
+        # Ray 2.61 starts a head only with a token (its default auth mode here is token): one for the whole cluster,
+        # as a deployment has, handed to every node and driver. Without it `ray start --head` aborts on a machine
+        # that has no ~/.ray/auth_token yet (a fresh CI machine).
+        self.ray_token = secrets.token_hex(32)
 
     def env(self, **extra) -> dict:
         env = dict(os.environ)
@@ -77,6 +82,8 @@ class Stack:
             PREFECT_API_URL=self.api_url,
             PREFECT_SERVER_ANALYTICS_ENABLED="false",
             RAY_ADDRESS=self.ray_address,
+            RAY_AUTH_MODE="token",
+            RAY_AUTH_TOKEN=self.ray_token,
             MEDPNET_WORKDIR=str(self.root / "work"),
             PYTHONUNBUFFERED="1",
         )
@@ -156,12 +163,20 @@ def stack():
     os.environ["MEDPNET_CONFIG"] = str(config)
     s = Stack(root)
     _seed_models(s.root / "work" / "models")
+    # This process joins the cluster as a driver too: it needs the cluster's token.
+    saved = {k: os.environ.get(k) for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN")}
+    os.environ.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=s.ray_token)
     try:
         s.start()
         yield s
     finally:
         s.stop()
         os.environ.pop("MEDPNET_CONFIG", None)
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         shutil.rmtree(root, ignore_errors=True)
 
 

@@ -53,6 +53,9 @@ def test_compose_has_the_four_roles_on_one_image_with_consistent_ports_and_env()
     # Every Ray node and the driver see the data at the same path (the settings' workdir).
     for name in ("ray-head", "ray-worker", "medpnet-serve"):
         assert services[name]["environment"]["MEDPNET_WORKDIR"] == "/data"
+        # Ray 2.61's cluster takes a token: one, from the environment compose runs in, on every node and the driver.
+        assert services[name]["environment"]["RAY_AUTH_MODE"] == "token"
+        assert services[name]["environment"]["RAY_AUTH_TOKEN"].startswith("${RAY_AUTH_TOKEN:?")
         assert any(v.endswith(":/data") for v in services[name]["volumes"])
 
 
@@ -60,6 +63,7 @@ def test_kuberay_cluster_pins_ray_and_shares_the_image_and_env():
     cluster = yaml.safe_load((INFRA / "kuberay-raycluster.yaml").read_text())
     assert cluster["apiVersion"] == "ray.io/v1" and cluster["kind"] == "RayCluster"
     assert cluster["spec"]["rayVersion"] == _pins()["ray"]
+    assert cluster["spec"]["authOptions"] == {"mode": "token", "secretName": "medpnet-ray-token"}
     head = cluster["spec"]["headGroupSpec"]["template"]["spec"]["containers"][0]
     workers = cluster["spec"]["workerGroupSpecs"]
     assert workers and workers[0]["minReplicas"] <= workers[0]["replicas"] <= workers[0]["maxReplicas"]
