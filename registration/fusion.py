@@ -6,7 +6,8 @@ The MLP (hidden 32-64-32) reads both channels' diagnostics and predicts the blen
 (eq. 5) on the error of the blended transform against ground truth. The epsilon self-updating filter then
 iterates candidate corrections `T* = exp(epsilon) T` and keeps, at each step, the candidate with the lowest
 residual RMSE to the target (eq. 6, 7); each channel alone is always a candidate, so the fused result is
-never worse by that residual than the better channel.
+never worse by that residual than the better channel. Channels closer than the residual can rank (a few um) keep
+the MLP's blend, within a tolerance of 0.1 % of that residual.
 """
 
 from __future__ import annotations
@@ -176,6 +177,16 @@ class FusionConfig(Config):
     referee_points: int = Field(50_000, ge=1000, description="source points of the referee's point-to-plane minimum")
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
+    )
+    # Below the referee's trigger nothing but the MLP can rank the channels: on the 64 table 4 pairs of `bench
+    # medpnet` the 17 pairs whose channels were under 5 um apart had residuals within 8e-4 of each other (relative:
+    # nanometres), so the filter's residual picked by its bias (the worse channel on 2 of them, 1.0-1.4 um behind)
+    # while the MLP's blend, trained on the truth, was within 1 um of the better channel on all 17.
+    mlp_trust_below_mm: float = Field(
+        0.005, ge=0, description="channels closer than this (largest point motion, mm): the MLP's blend is the answer"
+    )
+    mlp_trust_tolerance: float = Field(
+        1e-3, ge=0, description="... unless its residual is worse than the better channel's by more than this fraction"
     )
 
 
@@ -817,6 +828,20 @@ def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_c
     return gates
 
 
+def _trust_mlp(surface: ResidualSurface, check, blend: np.ndarray, channels: dict, config, disagreement: float):
+    """The filter's info for keeping the MLP's blend as it is, or None where the filter should rank: the channels
+    are further apart than mlp_trust_below_mm, or the blend's residual is worse than the better channel's by more than
+    mlp_trust_tolerance (a resolution no residual has between poses micrometres apart, so a blend that far off is not
+    the MLP's to keep)."""
+    if not config.use_model or disagreement > config.mlp_trust_below_mm:
+        return None
+    scores, _ = surface.common_scores(check, {"mlp": blend, **channels})
+    best = min(v for k, v in scores.items() if k != "mlp")
+    if scores["mlp"] > best * (1.0 + config.mlp_trust_tolerance):
+        return None
+    return {"start": "mlp", "picked": "mlp", "trusted_mlp": True, "scores_mm": {k: float(v) for k, v in scores.items()}}
+
+
 def _referee(
     source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent
 ):
@@ -949,14 +974,17 @@ def fuse_transforms(
     else:
         blend = next(iter(valid.values()))
         candidates, on_geodesic, pair = dict(valid), None, None
-    if config.epsilon_filter:
+    # How far apart the channels are decides who ranks them: the MLP alone, the filter, the referee, the polish (one
+    # channel left: nothing to disagree with); the target's extent also gives the referee and polish their spacing.
+    extent = robust_extent_mm(np.asarray(target))
+    disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
+    trusted = _trust_mlp(surface, check, blend, valid, config, disagreement) if pair is not None else None
+    if trusted is not None:
+        T, info = blend, trusted
+    elif config.epsilon_filter:
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
-    # How far apart the channels are decides the referee and the polish (one channel left: nothing to disagree with);
-    # the target's extent also gives both their point spacing.
-    extent = robust_extent_mm(np.asarray(target))
-    disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
     T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement, extent)
     # A CAD model's sample is exact, so the scan on the model's planes is the unbiased direction and the model on the
     # scan's noisy planes only adds that noise's bias: on four 200k-point scans against their meshes the one-way

@@ -165,6 +165,34 @@ def test_epsilon_filter_never_worse_than_better_channel(views, seed):
     assert fused.converged and fused.method == "fused"
 
 
+def test_channels_closer_than_the_residual_resolves_keep_the_mlp_blend(views):
+    source, target, T_gt = views
+    model = load_fusion_model()
+    # 2 um apart: nothing but the MLP can rank them, its blend stands (on the geodesic between the two).
+    icp = _stage("icp", se3.make_T(None, [0.001, 0.0, 0.0]) @ T_gt)
+    ndt = _stage("ndt", se3.make_T(None, [-0.001, 0.0, 0.0]) @ T_gt)
+    config = FusionConfig(polish_min_points=1000)
+    fused = fuse_transforms(source, target, icp, ndt, config, model=model)
+    flt = fused.extra["filter"]
+    assert flt["trusted_mlp"] and flt["picked"] == "mlp" and not fused.extra["referee"]["ran"]
+    blend = se3.interpolate(icp.T_target_source, ndt.T_target_source, fused.extra["alpha"])
+    np.testing.assert_allclose(fused.T_target_source, blend, atol=1e-12)
+    assert fused.extra["final_alpha"] == fused.extra["alpha"]
+    # Its residual is within the tolerance of the better channel's, over the same points.
+    sc = flt["scores_mm"]
+    assert sc["mlp"] <= min(sc["icp"], sc["ndt"]) * (1.0 + config.mlp_trust_tolerance)
+    # Trusted from further apart, a blend that fits worse than a channel by more than the tolerance is not kept:
+    # the filter ranks, and the right channel (ICP, NDT 0.4 mm off) wins.
+    ndt_off = _stage("ndt", se3.make_T(None, [0.0, 0.4, 0.0]) @ T_gt)
+    wide = FusionConfig(mlp_trust_below_mm=10.0, polish="never", referee=False)
+    fused = fuse_transforms(source, target, icp, ndt_off, wide, model=model)
+    assert "trusted_mlp" not in fused.extra["filter"]
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.01
+    # Without the model there is nothing to trust: the filter ranks.
+    fused = fuse_transforms(source, target, icp, ndt, FusionConfig(use_model=False, polish_min_points=1000))
+    assert "trusted_mlp" not in fused.extra["filter"]
+
+
 def test_free_epsilon_corrections_close_the_gap_to_the_truth(views):
     source, target, T_gt = views
     rng = np.random.default_rng(11)
