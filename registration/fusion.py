@@ -178,6 +178,14 @@ class FusionConfig(Config):
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
     )
+    # The polish's finest gate (0.5) until this was measured: over 192 table 4 pairs at 200k points (three seed sets,
+    # channels cached, the fusion rerun) fused within 1 um of the better channel on 114 / 117 / 120 / 120 of 128 at
+    # 0.3 / 0.5 / 0.75 / 1.0 spacings, 117 at 1.5 and 2.0, and 55 / 55 / 56 of 64 at 0.5 / 0.75 / 1.0 on the third:
+    # half a spacing keeps the source points whose nearest target point happens to be close, a selection by the
+    # target's sampling that the wider gate does not make; past a spacing the other view's edges come in.
+    referee_gate_spacings: float = Field(
+        1.0, gt=0, description="the referee's correspondence gate, in target point spacings"
+    )
     # Below the referee's trigger nothing but the MLP can rank the channels: on the 64 table 4 pairs of `bench
     # medpnet` the 17 pairs whose channels were under 5 um apart had residuals within 8e-4 of each other (relative:
     # nanometres), so the filter's residual picked by its bias (the worse channel on 2 of them, 1.0-1.4 um behind)
@@ -860,9 +868,9 @@ def _referee(
     index = surface.index if len(surface.points) == len(target) else None
     spacing = point_spacing_mm(np.asarray(target), extent)
     sample = sample_points(source, config.referee_points, config.seed + 1)
-    # One association at the finest gate, touched normals only: the start is within the disagreement (< 0.05 mm).
+    # One gate, touched normals only: the start is within the disagreement (< 0.05 mm).
     T_ref = polish_point_to_plane(
-        sample, target, T, spacing, gates_spacings=tuple(config.polish_gates_spacings[-1:]), max_associations=2,
+        sample, target, T, spacing, gates_spacings=(config.referee_gate_spacings,), max_associations=2,
         target_index=index, normals="touched",
     )  # fmt: skip
     candidates = {"filter": T, **channels}
