@@ -188,7 +188,7 @@ class FusionConfig(Config):
     )
     # Below the referee's trigger nothing but the MLP can rank the channels: on the 64 table 4 pairs of `bench
     # medpnet` the 17 pairs whose channels were under 5 um apart had residuals within 8e-4 of each other (relative:
-    # nanometres), so the filter's residual picked by its bias (the worse channel on 2 of them, 1.0-1.4 um behind)
+    # nanometres), so the filter's residual picked by its bias (the worse channel on 2 of them, 1.0-1.5 um behind)
     # while the MLP's blend, trained on the truth, was within 1 um of the better channel on all 17.
     mlp_trust_below_mm: float = Field(
         0.005, ge=0, description="channels closer than this (largest point motion, mm): the MLP's blend is the answer"
