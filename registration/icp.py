@@ -20,6 +20,7 @@ from pydantic import Field
 from registration import se3
 from registration.config import Config
 from registration.preprocess import (
+    KnnIndex,
     Prepared,
     estimate_normals,
     knn_index,
@@ -379,7 +380,7 @@ def polish_point_to_plane(
     max_associations: int = 3,
     reassociate_spacings: float = 0.05,
     gauss_newton_steps: int = 2,
-    target_index: o3d.core.nns.NearestNeighborSearch | None = None,
+    target_index: KnnIndex | None = None,
     target_normals: np.ndarray | None = None,
     normals: Literal["all", "touched"] = "all",
 ) -> np.ndarray:
@@ -447,7 +448,7 @@ def symmetric_polish(
     target_spacing_mm: float,
     gates_spacings: tuple[float, ...] = (1.5, 0.5),
     max_associations: int = 3,
-    target_index: o3d.core.nns.NearestNeighborSearch | None = None,
+    target_index: KnnIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(midpoint, forward, reverse): the full-resolution point-to-plane minimum of the source on the target's planes,
     that of the target on the source's planes (inverted), and their geodesic midpoint.

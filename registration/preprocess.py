@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
+from pykdtree.kdtree import KDTree
 
 from registration import se3
 from registration.results import StageResult
@@ -47,17 +48,36 @@ def to_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
 
 
-def knn_index(points: np.ndarray) -> o3d.core.nns.NearestNeighborSearch:
-    """Open3D's tensor kNN index of points (mm): one build, any number of `nearest` queries."""
-    index = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
-    index.knn_index()
-    return index
+class KnnIndex:
+    """A k-d tree over points (mm), built once for any number of `nearest` queries.
+
+    pykdtree, not Open3D's tensor index: at 200k points it builds in 15 ms instead of 70, queries as fast or faster
+    (50k nearest points: 25 against 41 ms), and releases the GIL while it works, where Open3D's call holds it, so the
+    ICP and NDT threads overlap (end to end on the bench's 200k pairs: 0.96x, the same transforms)."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        if len(self.points) == 0:
+            raise ValueError("kNN index: no points to index")
+        self._tree = KDTree(self.points)
+
+    def __len__(self) -> int:
+        return len(self.points)
 
 
-def nearest(index: o3d.core.nns.NearestNeighborSearch, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(indices, squared distances), each (len(q), k): the k nearest indexed points of each query."""
-    idx, d2 = index.knn_search(o3d.core.Tensor(np.ascontiguousarray(q, dtype=np.float64)), k)
-    return idx.numpy(), d2.numpy()
+def knn_index(points: np.ndarray) -> KnnIndex:
+    """The kNN index of points (mm): one build, any number of `nearest` queries."""
+    return KnnIndex(points)
+
+
+def nearest(index: KnnIndex, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(indices, squared distances), each (len(q), min(k, indexed points)): the k nearest indexed points of each
+    query, nearest first."""
+    k = min(k, len(index))
+    d2, idx = index._tree.query(np.ascontiguousarray(q, dtype=np.float64), k, sqr_dists=True)
+    if k == 1:
+        d2, idx = d2[:, None], idx[:, None]
+    return idx.astype(np.int64), d2
 
 
 def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.ndarray:
@@ -69,7 +89,7 @@ def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.nd
 
 
 def normals_at(
-    index: o3d.core.nns.NearestNeighborSearch, points: np.ndarray, idx: np.ndarray, radius_mm: float, max_nn: int
+    index: KnnIndex, points: np.ndarray, idx: np.ndarray, radius_mm: float, max_nn: int
 ) -> np.ndarray:
     """(len(idx), 3) normals of points[idx] from up to max_nn indexed neighbours within radius_mm: the neighbourhood
     `estimate_normals` takes, for only the points asked (a 50k-point sample of a source touches ~20 % of a 200k
