@@ -88,9 +88,7 @@ def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.nd
     return cloud.point.normals.numpy().astype(np.float64, copy=False)
 
 
-def normals_at(
-    index: KnnIndex, points: np.ndarray, idx: np.ndarray, radius_mm: float, max_nn: int
-) -> np.ndarray:
+def normals_at(index: KnnIndex, points: np.ndarray, idx: np.ndarray, radius_mm: float, max_nn: int) -> np.ndarray:
     """(len(idx), 3) normals of points[idx] from up to max_nn indexed neighbours within radius_mm: the neighbourhood
     `estimate_normals` takes, for only the points asked (a 50k-point sample of a source touches ~20 % of a 200k
     target: 0.08 s instead of 0.3 s for all). Fewer than 3 neighbours: NaN."""
