@@ -53,7 +53,7 @@ class KnnIndex:
 
     pykdtree, not Open3D's tensor index: at 200k points it builds in 15 ms instead of 70, queries as fast or faster
     (50k nearest points: 25 against 41 ms), and releases the GIL while it works, where Open3D's call holds it, so the
-    ICP and NDT threads overlap (end to end on the bench's 200k pairs: 0.96x, the same transforms)."""
+    ICP and NDT threads overlap (end to end on the bench's 200k pairs: 0.93x, the same transforms)."""
 
     def __init__(self, points: np.ndarray):
         self.points = np.ascontiguousarray(points, dtype=np.float64)
@@ -64,6 +64,19 @@ class KnnIndex:
     def __len__(self) -> int:
         return len(self.points)
 
+    def query(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """See `nearest`."""
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        # pykdtree answers a NaN query with an index past the end; Open3D raised. Say which, in a channel's terms.
+        bad = ~np.isfinite(q).all(axis=1)
+        if bad.any():
+            raise ValueError(f"kNN query: {int(bad.sum())} of {len(q)} points are not finite")
+        k = min(k, len(self.points))
+        d2, idx = self._tree.query(q, k, sqr_dists=True)
+        if k == 1:
+            d2, idx = d2[:, None], idx[:, None]
+        return idx.astype(np.int64), d2
+
 
 def knn_index(points: np.ndarray) -> KnnIndex:
     """The kNN index of points (mm): one build, any number of `nearest` queries."""
@@ -72,12 +85,8 @@ def knn_index(points: np.ndarray) -> KnnIndex:
 
 def nearest(index: KnnIndex, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(indices, squared distances), each (len(q), min(k, indexed points)): the k nearest indexed points of each
-    query, nearest first."""
-    k = min(k, len(index))
-    d2, idx = index._tree.query(np.ascontiguousarray(q, dtype=np.float64), k, sqr_dists=True)
-    if k == 1:
-        d2, idx = d2[:, None], idx[:, None]
-    return idx.astype(np.int64), d2
+    query, nearest first. A non-finite query point is a ValueError (a channel reports it as failed)."""
+    return index.query(q, k)
 
 
 def estimate_normals(points: np.ndarray, radius_mm: float, max_nn: int) -> np.ndarray:

@@ -41,3 +41,9 @@ def test_nearest_returns_at_most_the_indexed_points():
 def test_an_empty_index_is_a_clear_error():
     with pytest.raises(ValueError, match="no points"):
         knn_index(np.zeros((0, 3)))
+
+
+def test_a_non_finite_query_is_a_clear_error():
+    index = knn_index(np.random.default_rng(0).uniform(0, 1, (50, 3)))
+    with pytest.raises(ValueError, match="1 of 2 points are not finite"):
+        nearest(index, np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0]]))
