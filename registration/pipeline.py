@@ -213,7 +213,7 @@ def register(
     prepared = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
     if config.parallel:
         futures = submit_channels(source, target, coarse.T_target_source, config.icp, config.ndt, prepared)
-        # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, ~0.1 s
+        # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, 0.02 s
         # at 200k points) is built on the thread NDT frees, while ICP still runs.
         surface_future = channel_pool().submit(residual_surface, target, config.fusion)
         # And the target's range image for the final pose's visibility test (cached on the pair, ~0.1 s).
