@@ -8,9 +8,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-import open3d as o3d
 
 from registration import se3
+from registration.preprocess import knn_index, nearest
 
 
 def rotation_error_deg(T_est: np.ndarray, T_gt: np.ndarray) -> float:
@@ -55,13 +55,10 @@ def gt_point_rmse_mm(source_points: np.ndarray, T_est: np.ndarray, T_gt: np.ndar
     return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
 
 
-def _as_o3d(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-
-
 def nearest_distances_mm(points: np.ndarray, target_points: np.ndarray) -> np.ndarray:
     """Distance from each point to its nearest neighbour in the target (mm)."""
-    return np.asarray(_as_o3d(points).compute_point_cloud_distance(_as_o3d(target_points)))
+    _, d2 = nearest(knn_index(target_points), np.asarray(points, dtype=np.float64))
+    return np.sqrt(d2[:, 0])
 
 
 def residual_rmse_mm(

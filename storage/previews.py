@@ -17,7 +17,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import as_points
+from registration.preprocess import as_points, knn_index, nearest
 
 SOURCE_RGB = (0.93, 0.45, 0.10)  # orange
 TARGET_RGB = (0.15, 0.40, 0.80)  # blue
@@ -83,16 +83,12 @@ def point_to_plane_residuals_mm(points: np.ndarray, target: np.ndarray, k: int =
     distance also counts the scanner's sampling spacing (about 1 mm on a large part), which hides a 0.01 mm fit.
     Normals are the PCA of the k nearest target points around each nearest target point.
     """
-    import open3d as o3d
-
-    nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(target, dtype=np.float64)))
-    nns.knn_index()
-    idx, d2 = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)), 1)
-    idx, dist = idx.numpy()[:, 0], np.sqrt(d2.numpy()[:, 0])
+    index = knn_index(target)
+    idx, d2 = nearest(index, points)
+    idx, dist = idx[:, 0], np.sqrt(d2[:, 0])
     used, inverse = np.unique(idx, return_inverse=True)
-    k = min(k, len(target))
-    nb, _ = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(target[used])), k)
-    P = target[nb.numpy()]
+    nb, _ = nearest(index, target[used], k)
+    P = target[nb]
     P = P - P.mean(axis=1, keepdims=True)
     _, vecs = np.linalg.eigh(np.einsum("mki,mkj->mij", P, P))
     normals = vecs[:, :, 0][inverse]
