@@ -13,6 +13,7 @@ every large block to the OS (so freed tensors do not hide later peaks).
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import gc
 import threading
 import time
@@ -94,13 +95,21 @@ def attention_costs(sizes, quick: bool, net_cfg: NetConfig) -> list[dict]:
     return rows
 
 
-def _pairs(n: int, rotation: str, points: int, offset: int):
+def _pairs(n: int, rotation: str, points: int, offset: int, light: bool = False):
+    """The test split's pairs; `light` keeps only what the coarse stage and its scoring read (a 200k-point pair
+    carries ~30 MB of clean copies, normals and masks; 160 of them would hold ~5 GB)."""
     from registration.synthetic import make_pair
 
-    return [
-        make_pair(TEST_SEED + offset + i, n_points=points, noise_mm=0.1, rotation=rotation, scale_range=(0.95, 1.05))
-        for i in range(n)
-    ]
+    pairs = []
+    for i in range(n):
+        seed = TEST_SEED + offset + i
+        p = make_pair(seed, n_points=points, noise_mm=0.1, rotation=rotation, scale_range=(0.95, 1.05))
+        if light:
+            p = dataclasses.replace(
+                p, clean_source=None, clean_target=None, source_outlier=None, target_outlier=None, target_normals=None
+            )
+        pairs.append(p)
+    return pairs
 
 
 def robot_prior(pair, k: int, rotation_deg: float = 2.0, translation_mm: float = 3.0) -> np.ndarray:
@@ -152,6 +161,33 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
         "failures_flagged": sum(m["flagged"] for m in misses),
         "failures_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
         "failures_detail": misses,
+    }
+
+
+SCANNER_SO3 = "uniform_so3_scanner"
+
+
+def _pipeline_on_misses(pairs: list, row: dict) -> dict:
+    """The whole pipeline (coarse, ICP || NDT, fusion, the final visibility review) on the coarse stage's misses:
+    what a user gets for them. A pair the stage landed within 10 deg the fine stage takes to the truth (the
+    table 4 protocol), so only the misses are rerun."""
+    from registration.pipeline import PipelineConfig, load_models, register
+
+    config = PipelineConfig()
+    models = load_models(config)
+    outcomes = []
+    for miss in row.get("failures_detail", []):
+        pair = pairs[miss["pair"]]
+        res = register(pair.source, pair.target, config, models)
+        err = metrics.rotation_error_deg(res.T_target_source, pair.T_target_source)
+        outcomes.append({"pair": miss["pair"], "family": pair.family, "rot_err_deg": float(err),
+                         "review": res.review, "error": res.error})  # fmt: skip
+    wrong = [o for o in outcomes if o["rot_err_deg"] >= 10.0]
+    return {
+        "pipeline_within_10deg": 1.0 - len(wrong) / max(len(pairs), 1),
+        "pipeline_misses": len(wrong),
+        "pipeline_unflagged_misses": sum(not (o["review"] or o["error"]) for o in wrong),
+        "pipeline_on_coarse_misses": outcomes,
     }
 
 
@@ -232,6 +268,15 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         n_so3,
         progress,
     )
+    # The same rotations at the scanner's density (200k points a view, what the nightly flow registers): the
+    # verification voxel is set by a point count (2500), but the dense fitness and the visibility test read the
+    # raw points, so density changes what the stage can tell apart. Its misses then go through the whole pipeline:
+    # whether the fine stage mends them, flags them for review, or returns a wrong pose unflagged.
+    n_dense, dense_points = (2, 20_000) if quick else (n_so3, 200_000)
+    dense_pairs = _pairs(n_dense, "uniform", dense_points, 10_000, light=True)
+    dense_rows = table_rows(SCANNER_SO3, dense_pairs, models, ["coarse_stage", "coarse_stage_prior"], n_dense, progress)
+    dense_rows[0].update(_pipeline_on_misses(dense_pairs, dense_rows[0]))
+    rows += dense_rows
     attention = attention_costs([1024, 2048, 4096], quick, models["efficient_dcp"].net.cfg)
 
     def get(method, condition, key):
@@ -272,6 +317,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
             "coarse_stage", "uniform_so3", "failures_truth_fits_no_better"
         ),
         "coarse_stage_flagged_ambiguous_uniform_so3": get("coarse_stage", "uniform_so3", "flagged_ambiguous"),
+        "coarse_stage_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "within_10deg"),
+        "coarse_stage_prior_within_10deg_uniform_so3_scanner": get("coarse_stage_prior", SCANNER_SO3, "within_10deg"),
+        "pipeline_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_within_10deg"),
+        "pipeline_unflagged_misses_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_unflagged_misses"),
     }
     result = {
         "rows": rows,

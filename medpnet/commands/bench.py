@@ -39,7 +39,9 @@ def fine(quick: bool = QUICK, out: Path = OUT):
 def coarse(
     quick: bool = QUICK,
     out: Path = OUT,
-    so3_pairs: int = typer.Option(None, "--so3-pairs", help="Uniform-SO(3) pairs (default 160; 5 with --quick)."),
+    so3_pairs: int = typer.Option(
+        None, "--so3-pairs", help="Uniform-SO(3) pairs at each density (default 160; with --quick 5 and 2)."
+    ),
 ):
     """Table 1 and the attention cost: Efficient DCP vs DCP-v2, FPFH+RANSAC and FGR."""
     _run("coarse", quick, out, so3_pairs=so3_pairs)
@@ -49,7 +51,7 @@ def coarse(
 def medpnet(
     quick: bool = QUICK,
     out: Path = OUT,
-    pairs: int = typer.Option(None, "--pairs", help="Pairs per condition (default 8; 3 with --quick)."),
+    pairs: int = typer.Option(None, "--pairs", help="Pairs per condition (default 32; 3 with --quick)."),
     points: int = typer.Option(None, "--points", help="Points per view (default 200000; 8000 with --quick)."),
 ):
     """Table 4 and the fusion ablation: every stage and the whole pipeline vs Open3D's global pipeline."""
