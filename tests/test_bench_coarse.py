@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from bench.coarse import _pairs, _pipeline_on_misses
 
+
 def test_pipeline_on_misses_registers_each_listed_pair_and_counts_the_wrong_and_the_unflagged():
     pairs = _pairs(2, "per_axis", 20_000, 0, light=True)
     assert all(p.clean_source is None and p.target_normals is None for p in pairs)  # light: what the stage reads
