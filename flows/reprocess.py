@@ -197,7 +197,7 @@ def _submit_pair(ref: PairRef, spec: RunSpec, config: FlowsConfig, overwrite: bo
     chain += [("icp", icp), ("ndt", ndt)]
     task, res = opts(fuse_task, config.fuse)
     with remote_options(**res.remote_options()):
-        fused = task.submit(pair, icp, ndt, spec, pair_name=name)
+        fused = task.submit(pair, icp, ndt, spec, pair_name=name, coarse=coarse)
     chain.append(("fuse", fused))
     task, res = opts(archive_task, config.archive)
     with remote_options(**res.remote_options()):

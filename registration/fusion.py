@@ -945,8 +945,12 @@ def fuse_transforms(
     model: FusionModel | None = None,
     surface: ResidualSurface | None = None,
     target_is_scan: bool = True,
+    ruled_out: dict[str, str] | None = None,
 ) -> StageResult:
     """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter.
+
+    `ruled_out` names channels to leave out, with why (`registration.pipeline.prior_walk_offs`: one that turned
+    away from a kept robot-pose prior); the fusion goes on with the other, as with one that returned no transform.
 
     `surface` (from `residual_surface(target, config)`) may be built ahead, e.g. while a channel still runs.
     `target_is_scan` False (a CAD model's sample): the polish runs one way whatever `config.polish_symmetric` says.
@@ -956,7 +960,8 @@ def fuse_transforms(
     surface = surface or residual_surface(target, config)
     check = sample_points(source, config.n_check_points, config.seed)
     channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
-    valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4)}
+    ruled_out = ruled_out or {}
+    valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4) and k not in ruled_out}
     if not valid:
         return StageResult("fused", np.eye(4), message="fusion: neither channel returned a finite rigid transform")
     ch_scores, _ = surface.common_scores(check, valid)
@@ -1016,6 +1021,7 @@ def fuse_transforms(
     else:
         final_alpha = on_geodesic.get(picked, alpha)
     msg = f"mlp alpha={alpha:.3f}, final alpha={final_alpha:.3f}, picked {picked}"
+    msg += "".join(f"; {k} left out: {why}" for k, why in ruled_out.items())
     if not converged:
         msg += "; not converged: " + (
             "neither channel converged" if not (icp.converged or ndt.converged) else "low fitness"
@@ -1040,5 +1046,6 @@ def fuse_transforms(
             "filter": info,
             "referee": referee_info,
             "polish": polish_info,
+            "ruled_out": dict(ruled_out),
         },
     )

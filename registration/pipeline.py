@@ -52,6 +52,15 @@ class PipelineConfig(Config):
     prior_min_fitness_ratio: float = Field(
         0.7, ge=0, le=1, description="the prior verifies when its fitness is at least this x the winner's"
     )
+    # Off by default. The ICP channel's wide first level (0.04 of the diagonal, point-to-point) is for coarse poses
+    # 10-20 deg off; from a kept robot pose 2 deg off it turned 200k-point pump bodies about the bore (17, 61 and 4.5
+    # deg; NDT held the truth). Started at the verified voxel (1.0) ICP ended within 0.01 deg on those, but over 60
+    # uniform-SO(3) pairs with priors the flat covers ended further off (GT RMS 18.4 -> 28.1 um, a gearbox housing
+    # 76 -> 178 um): the wide level pulls their in-plane offsets in. `prior_max_rotation_deg` rules out a channel that
+    # turns that far instead (`prior_walk_offs`).
+    prior_start_voxels: float = Field(
+        0.0, ge=0, description="ICP first voxel / the verified voxel when the coarse stage kept the prior; 0 = off"
+    )
 
 
 @dataclass
@@ -107,7 +116,8 @@ def sample_mesh(
 def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     """Keep the robot-pose hypothesis when it verifies within `prior_fitness_slack` of the winner, or when the winner
     is further than `prior_max_rotation_deg` from it and the prior verified in place (its short ICP moved it less
-    than that) with at least `prior_min_fitness_ratio` of the winner's fitness.
+    than that) with at least `prior_min_fitness_ratio` of the winner's fitness. A winner within that angle of the
+    prior is what the robot reports: it stays, no longer ambiguous.
 
     A one-sided scan of a near-symmetric part fits its flip as well (measured: 180 deg off at the same fitness
     against a CAD model) or better (a quarter turn of a pump body); geometry cannot tell them apart, the robot pose
@@ -117,23 +127,69 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
     if prior is None or coarse.extra.get("chosen") == "prior":
         return
-    T_prior = se3.from_list(prior["T_target_source"])
+    # Its finest pose and fitness: where the stage re-scored the prior among the finalists, that pose (on a 200k-point
+    # cover the verification left the prior 10.7 deg off, the finer one took it to 0.1) and a fitness at the same
+    # voxel as the winner's.
+    rescored = "fine_T_target_source" in prior
+    T_prior = se3.from_list(prior["fine_T_target_source"] if rescored else prior["T_target_source"])
+    prior_fitness = float(prior["fine_fitness"] if rescored else prior["fitness"])
+    prior_rmse = float(prior["fine_rmse_mm"] if rescored else prior["rmse_mm"])
     gate = config.prior_max_rotation_deg
     # A prior verifies in place: its short ICP moved it by about the robot's error, not off to another fit.
     moved = se3.geodesic_rotation_error_deg(T_prior[:3, :3], se3.from_list(prior["T_initial"])[:3, :3])
     apart = se3.geodesic_rotation_error_deg(coarse.T_target_source[:3, :3], T_prior[:3, :3])
-    fits = prior["fitness"] >= config.prior_min_fitness_ratio * coarse.fitness
-    if prior["fitness"] >= coarse.fitness - config.prior_fitness_slack:
+    fits = prior_fitness >= config.prior_min_fitness_ratio * coarse.fitness
+    if prior_fitness >= coarse.fitness - config.prior_fitness_slack:
         why = f"within {config.prior_fitness_slack} of the best"
     elif gate is not None and moved <= gate and fits and apart > gate:
         why = f"the winner is {apart:.0f} deg from it: a symmetry"
+    elif gate is not None and apart <= gate:
+        # The geometry's choice is where the robot says the part is: the prior settles the ambiguity for it.
+        if coarse.extra.get("ambiguous"):
+            coarse.extra["ambiguous"] = None
+            coarse.message += f"; the robot-pose prior agrees ({apart:.1f} deg from the chosen pose)"
+        return
     else:
+        if coarse.extra.get("ambiguous"):  # it says "pass a prior": one was passed, say why it did not settle it
+            coarse.extra["ambiguous"] += (
+                f" (the prior given was not kept: verified fitness {prior_fitness:.3f} against the winner's "
+                f"{coarse.fitness:.3f}, its short ICP turned it {moved:.0f} deg)"
+            )
         return
     coarse.T_target_source = T_prior
-    coarse.fitness, coarse.rmse_mm = float(prior["fitness"]), float(prior["rmse_mm"])
+    coarse.fitness, coarse.rmse_mm = prior_fitness, prior_rmse
     coarse.extra["chosen"] = "prior"
     coarse.extra["ambiguous"] = None  # the robot pose settles what the geometry could not
-    coarse.message += f"; kept the prior instead (fitness {prior['fitness']:.3f}, {why})"
+    coarse.message += f"; kept the prior instead (fitness {prior_fitness:.3f}, {why})"
+
+
+def fine_start(prepared: Prepared, coarse: StageResult, config: PipelineConfig) -> tuple[Prepared, ICPConfig]:
+    """The fine channels' start from the coarse stage's result: the pair posed at its transform, with the voxel it
+    verified at, and the ICP config (a kept robot-pose prior starts ICP at that voxel: `prior_start_voxels`)."""
+    start = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
+    icp = config.icp
+    if coarse.extra.get("chosen") == "prior" and config.prior_start_voxels > 0 and icp.verified_start_voxels <= 0:
+        icp = icp.model_copy(update={"verified_start_voxels": config.prior_start_voxels})
+    return start, icp
+
+
+def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], config: PipelineConfig) -> dict[str, str]:
+    """The fine channels that turned further than `prior_max_rotation_deg` from a kept robot-pose prior, with why:
+    the fusion leaves them out. A robot reports the view to a degree or two, so a channel 60 deg off it walked along a
+    turn the geometry does not hold (a pump body about its bore), where the fusion's residual cannot tell the two
+    apart. When every channel walked off there is nothing to prefer: none is left out."""
+    gate = config.prior_max_rotation_deg
+    if coarse.extra.get("chosen") != "prior" or gate is None:
+        return {}
+    R_prior = coarse.T_target_source[:3, :3]
+    out = {}
+    for name, stage in channels.items():
+        T = stage.T_target_source
+        if se3.is_rigid(T, 1e-4):
+            turn = se3.geodesic_rotation_error_deg(T[:3, :3], R_prior)
+            if turn > gate:
+                out[name] = f"turned {turn:.0f} deg from the kept robot-pose prior (more than {gate:.0f})"
+    return out if len(out) < len(channels) else {}
 
 
 def coarse_stage(
@@ -210,9 +266,9 @@ def register(
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared, target_is_scan)
     surface = None
     # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
-    prepared = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
+    prepared, icp_config = fine_start(prepared, coarse, config)
     if config.parallel:
-        futures = submit_channels(source, target, coarse.T_target_source, config.icp, config.ndt, prepared)
+        futures = submit_channels(source, target, coarse.T_target_source, icp_config, config.ndt, prepared)
         # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, 0.02 s
         # at 200k points) is built on the thread NDT frees, while ICP still runs.
         surface_future = channel_pool().submit(residual_surface, target, config.fusion)
@@ -224,12 +280,13 @@ def register(
             view_future.result()
     else:
         icp, ndt = run_channels(
-            source, target, coarse.T_target_source, icp_config=config.icp, ndt_config=config.ndt,
+            source, target, coarse.T_target_source, icp_config=icp_config, ndt_config=config.ndt,
             parallel=False, prepared=prepared,
         )  # fmt: skip
     fused = fuse_transforms(
-        source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan
-    )
+        source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan,
+        ruled_out=prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config),
+    )  # fmt: skip
     review_visibility(prepared, fused, config.coarse.visibility, target_is_scan)
 
     error = None

@@ -154,8 +154,13 @@ def coarse_task(pair: PairData, spec: RunSpec, pair_name: str = "") -> StageResu
 def icp_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_name: str = "") -> StageResult:
     """Multi-scale ICP seeded with the coarse transform (None: the pair's prior, for training triples)."""
     from registration.icp import align_prepared
+    from registration.pipeline import fine_start
 
-    return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config_for(spec).icp)
+    config = config_for(spec)
+    if coarse is None:
+        return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config.icp)
+    start, icp = fine_start(prepared(pair), coarse, config)  # as `register` starts it
+    return align_prepared(start, icp)
 
 
 @stage_task("ndt")
@@ -173,13 +178,22 @@ def _seed(pair: PairData, coarse: StageResult | None) -> np.ndarray:
 
 
 @stage_task("fuse")
-def fuse_task(pair: PairData, icp: StageResult, ndt: StageResult, spec: RunSpec, pair_name: str = "") -> StageResult:
-    """Fusion MLP weight, geodesic blend, epsilon filter; then the final pose's visibility test."""
+def fuse_task(
+    pair: PairData,
+    icp: StageResult,
+    ndt: StageResult,
+    spec: RunSpec,
+    pair_name: str = "",
+    coarse: StageResult | None = None,
+) -> StageResult:
+    """Fusion MLP weight, geodesic blend, epsilon filter; then the final pose's visibility test. With the coarse
+    result, a channel that turned away from a kept robot-pose prior is left out, as `register` does."""
     from registration.fusion import fuse_transforms
-    from registration.pipeline import review_visibility
+    from registration.pipeline import prior_walk_offs, review_visibility
 
     config, models = pipeline_for(spec)
-    fused = fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion)
+    ruled_out = prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config) if coarse is not None else None
+    fused = fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion, ruled_out=ruled_out)
     review_visibility(prepared(pair), fused, config.coarse.visibility)  # as `register` does: scans, sensor frames
     return fused
 

@@ -226,3 +226,25 @@ def test_a_quarter_turn_that_out_fits_the_truth_is_ruled_out_by_the_target_senso
     off = coarse_align(p.source, p.target, CoarseConfig(visibility={"enabled": False}))
     assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 45.0
     assert off.extra["ambiguous"] and off.extra["visibility_violation"] is None
+
+
+def test_a_robot_pose_prior_is_verified_in_place_where_the_wide_first_level_turns_it():
+    # `bench coarse`'s uniform-SO(3) pair 43 at the scanner's density (a pump body, 200k points a view), the robot
+    # pose 2 deg off: the verification's point-to-point first level with a 10-voxel gate pulls it about the bore to
+    # 18 deg; point-to-plane within 2 voxels at both levels keeps it where the robot put it. (On a 6k-point pump
+    # body it went the other way round: the default runs both and keeps the better fit unless it turned much more.)
+    from bench.coarse import TEST_SEED, robot_prior
+
+    p = make_pair(TEST_SEED + 10_043, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    prior = robot_prior(p, 43)
+    cfg = CoarseConfig(use_network=False, use_fallback="never", include_identity=False, include_centroid=False,
+                       symmetry_flips=False)  # fmt: skip
+    tight = coarse_align(p.source, p.target, cfg.model_copy(update={"prior_verification": "tight"}),
+                         prior_T_target_source=prior)  # fmt: skip
+    both = coarse_align(p.source, p.target, cfg, prior_T_target_source=prior)  # the default: the 18 deg turn loses
+    np.testing.assert_allclose(both.T_target_source, tight.T_target_source, atol=1e-12)
+    wide = coarse_align(p.source, p.target, cfg.model_copy(update={"prior_verification": "wide"}),
+                        prior_T_target_source=prior)  # fmt: skip
+    assert tight.extra["chosen"] == wide.extra["chosen"] == "prior"
+    assert metrics.rotation_error_deg(tight.T_target_source, p.T_target_source) < 1.0
+    assert metrics.rotation_error_deg(wide.T_target_source, p.T_target_source) > 10.0

@@ -216,6 +216,16 @@ def test_one_broken_channel_falls_back_and_both_broken_is_not_converged(views):
     assert not none.converged and se3.is_rigid(none.T_target_source)
 
 
+def test_a_ruled_out_channel_takes_no_part(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(8)
+    icp, ndt = _stage("icp", _perturb(T_gt, rng, 0.05, 0.05)), _stage("ndt", _perturb(T_gt, rng, 0.05, 0.05))
+    fused = fuse_transforms(source, target, icp, ndt, FusionConfig(use_model=False), ruled_out={"ndt": "walked off"})
+    np.testing.assert_allclose(fused.T_target_source, icp.T_target_source, atol=1e-9)
+    assert fused.extra["weights"]["ndt"] == 0.0 and fused.extra["ruled_out"] == {"ndt": "walked off"}
+    assert "ndt left out: walked off" in fused.message and fused.converged
+
+
 def test_polish_pulls_a_slid_pose_back_to_the_truth(views):
     source, target, T_gt = views
     # 0.6 mm along the box's long axis and 0.05 deg: the in-plane slide the pyramid's subsets can leave on flat parts.

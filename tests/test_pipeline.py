@@ -54,6 +54,58 @@ def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
     np.testing.assert_allclose(back.T_target_source, res.T_target_source)
 
 
+def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_may_start_at_the_verified_voxel(
+    config, models
+):
+    # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: ICP's
+    # wide first level (0.04 of the diagonal, point-to-point) turns the part 61 deg about its bore, where the fusion's
+    # residual cannot tell that pose from the truth. A channel that far from a kept prior takes no part.
+    from bench.coarse import TEST_SEED, robot_prior
+    from registration.icp import align_prepared
+    from registration.pipeline import coarse_stage, fine_start
+    from registration.preprocess import prepare
+
+    pair = make_pair(TEST_SEED + 10_087, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    prior = robot_prior(pair, 87)
+    res = register(pair.source, pair.target, config, models, prior_T_target_source=prior)
+    assert res.stages["coarse"].extra["chosen"] == "prior" and res.error is None
+    assert metrics.rotation_error_deg(res.stages["coarse"].T_target_source, pair.T_target_source) < 1.0
+    assert metrics.rotation_error_deg(res.stages["icp"].T_target_source, pair.T_target_source) > 45.0
+    fused = res.stages["fused"]
+    assert set(fused.extra["ruled_out"]) == {"icp"} and "icp left out: turned" in fused.message
+    assert fused.extra["weights"]["ndt"] == 1.0
+    assert metrics.rotation_error_deg(res.T_target_source, pair.T_target_source) < 10.0
+    # The start `register` and the flow's ICP task take: the verified voxel travels with the coarse pose. With
+    # prior_start_voxels ICP starts there from a kept prior and holds the truth (off by default: see its comment).
+    p = prepare(pair.source, pair.target, None)
+    coarse = coarse_stage(pair.source, pair.target, config, models, prior, p)
+    start, icp = fine_start(p, coarse, config)
+    assert start.init_voxel_mm == coarse.extra["voxel_mm"] and icp.verified_start_voxels == 0.0
+    at_voxel = config.model_copy(update={"prior_start_voxels": 1.0})
+    start, icp = fine_start(p, coarse, at_voxel)
+    assert icp.verified_start_voxels == 1.0
+    held = align_prepared(start, icp)
+    assert metrics.rotation_error_deg(held.T_target_source, pair.T_target_source) < 0.1
+
+
+def test_prior_walk_offs_leaves_out_only_a_channel_that_turned_away_from_a_kept_prior():
+    from registration.pipeline import prior_walk_offs
+    from registration.results import StageResult
+
+    T = se3.make_T(se3.rotation_about_axis([0, 0, 1], 20.0), [1.0, 0.0, 0.0])
+    near = StageResult("icp", se3.make_T(se3.rotation_about_axis([0, 0, 1], 3.0)) @ T)
+    far = StageResult("ndt", se3.make_T(se3.rotation_about_axis([1, 0, 0], 40.0)) @ T)
+    kept = StageResult("coarse", T, extra={"chosen": "prior"})
+    cfg = PipelineConfig()
+    out = prior_walk_offs(kept, {"icp": near, "ndt": far}, cfg)
+    assert set(out) == {"ndt"} and "turned 40 deg" in out["ndt"]
+    assert prior_walk_offs(kept, {"icp": far, "ndt": far}, cfg) == {}  # both walked off: none is preferred
+    assert prior_walk_offs(StageResult("coarse", T, extra={"chosen": "ransac"}), {"icp": near, "ndt": far}, cfg) == {}
+    assert (
+        prior_walk_offs(kept, {"icp": near, "ndt": far}, cfg.model_copy(update={"prior_max_rotation_deg": None})) == {}
+    )
+
+
 def test_scan_registers_to_its_cad_mesh(config, models):
     part = make_part("gearbox_housing", seed=5)
     rng = np.random.default_rng(5)
@@ -130,12 +182,10 @@ def test_a_robot_prior_outvotes_a_symmetry_of_the_part(config, models):
     geometry = coarse_stage(pair.source, pair.target, config, models)
     assert metrics.rotation_error_deg(geometry.T_target_source, pair.T_target_source) > 45.0  # the symmetry wins
     trusted = coarse_stage(pair.source, pair.target, config, models, prior)
-    assert trusted.extra["chosen"] == "prior" and "symmetry" in trusted.message
+    # Re-scored among the finalists at the fine voxel the prior fits as well as the quarter turn (0.909 against
+    # 0.902): kept within the slack, before the symmetry rule (a winner > 10 deg from a prior that verified in place).
+    assert trusted.extra["chosen"] == "prior" and "kept the prior instead" in trusted.message
     assert metrics.rotation_error_deg(trusted.T_target_source, pair.T_target_source) < 2.0
-    # Without the rule, the fitter quarter turn is kept over the prior.
-    free = config.model_copy(update={"prior_max_rotation_deg": None})
-    assert metrics.rotation_error_deg(coarse_stage(pair.source, pair.target, free, models, prior).T_target_source,
-                                      pair.T_target_source) > 45.0  # fmt: skip
 
 
 def test_a_wrong_robot_prior_does_not_outvote_the_geometry(config, models):
@@ -165,3 +215,43 @@ def test_a_slid_pose_the_target_sensor_rules_out_is_marked_for_review(config, mo
     assert fused.extra["visibility_violation"] > LIMIT
     assert res.review and "sensor saw through" in res.review
     assert res.to_json()["review"] == res.review
+
+
+def test_a_prior_that_agrees_with_the_chosen_pose_settles_its_ambiguity_and_one_that_does_not_says_why():
+    from registration.pipeline import _prefer_prior
+    from registration.results import StageResult
+
+    T_win = se3.make_T(se3.rotation_about_axis([0, 0, 1], 30.0), [1.0, 2.0, 3.0])
+    T_prior = se3.make_T(se3.rotation_about_axis([0, 0, 1], 33.0), [1.0, 2.0, 3.0])  # 3 deg off the winner
+
+    def coarse(prior_fitness, T_p=T_prior):
+        prior = {"name": "prior", "fitness": prior_fitness, "rmse_mm": 1.0, "T_target_source": se3.as_list(T_p),
+                 "T_initial": se3.as_list(T_p)}  # fmt: skip
+        extra = {"hypotheses": [prior], "chosen": "ransac", "ambiguous": "turn fits as well"}
+        return StageResult("coarse", T_win.copy(), fitness=0.95, rmse_mm=1.0, message="chose ransac", extra=extra)
+
+    agrees = coarse(0.5)  # fits far worse, but where the winner is: the robot confirms the geometry's choice
+    _prefer_prior(agrees, PipelineConfig())
+    assert agrees.extra["chosen"] == "ransac" and agrees.extra["ambiguous"] is None and "agrees" in agrees.message
+    np.testing.assert_allclose(agrees.T_target_source, T_win)
+    # 90 deg away and fitting far worse (a wrong pose reported): the winner stays flagged, with the prior's numbers.
+    T_far = se3.make_T(se3.rotation_about_axis([0, 0, 1], 120.0), [1.0, 2.0, 3.0])
+    far = coarse(0.3, T_far)
+    _prefer_prior(far, PipelineConfig())
+    assert far.extra["chosen"] == "ransac" and "the prior given was not kept" in far.extra["ambiguous"]
+    # Fitting worse but within prior_min_fitness_ratio, verified in place, the winner 90 deg away: a symmetry.
+    symmetric = coarse(0.75, T_far)
+    _prefer_prior(symmetric, PipelineConfig())
+    assert symmetric.extra["chosen"] == "prior" and "a symmetry" in symmetric.message
+    # Within the fitness slack: the prior is kept, at its finest pose where the stage re-scored it.
+    kept = coarse(0.94, T_far)
+    _prefer_prior(kept, PipelineConfig())
+    assert kept.extra["chosen"] == "prior" and kept.extra["ambiguous"] is None
+    np.testing.assert_allclose(kept.T_target_source, T_far)
+    rescored = coarse(0.5, T_far)
+    T_fine = se3.make_T(se3.rotation_about_axis([0, 0, 1], 119.0), [1.0, 2.0, 3.0])
+    prior = rescored.extra["hypotheses"][0]
+    prior.update({"fine_T_target_source": se3.as_list(T_fine), "fine_fitness": 0.94, "fine_rmse_mm": 0.5})
+    _prefer_prior(rescored, PipelineConfig())
+    assert rescored.extra["chosen"] == "prior" and rescored.fitness == 0.94 and rescored.rmse_mm == 0.5
+    np.testing.assert_allclose(rescored.T_target_source, T_fine)

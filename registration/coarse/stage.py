@@ -43,6 +43,18 @@ class CoarseConfig(Config):
     verify_iterations: int = Field(15, ge=1, description="ICP iterations per verification level (two levels)")
     verify_distance_voxels: float = Field(2.0, gt=0, description="inlier distance of the verified fitness (voxels)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
+    # A robot pose is a degree or two and a few mm off, and about a near-round part's bore the geometry barely holds
+    # the turn, so a short ICP can walk it off: the wide point-to-point first level (there for network guesses 10-20
+    # deg off) pulled two 200k-point pump bodies' priors 2 deg off to 10 and 18 deg, where point-to-plane within 2
+    # voxels at both levels ("tight") kept them at 0.2-0.5 deg; on a 6k-point pump body it was the other way round
+    # (tight 15 deg, wide 0.3), and from a prior 5 deg off a CAD model's tight result stopped short (5.6 mm).
+    # "both" runs the two and keeps the better fit unless it turned the pose prior_turn_margin_deg more than the other.
+    prior_verification: Literal["wide", "tight", "both"] = Field(
+        "both", description="how a robot-pose prior is verified: the hypotheses' ICP, point-to-plane only, or both"
+    )
+    prior_turn_margin_deg: float = Field(
+        5.0, ge=0, description='"both": the better fit is kept unless it turned the prior this much more than the other'
+    )
     symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
     round_axis_ratio: float = Field(0.8, gt=0, le=1, description="two principal spreads this close: a round axis")
     # Pump bodies carry stubs on quarter azimuths and bolt circles of 6: a quarter or a sixth turn of the leader
@@ -90,16 +102,17 @@ class _Verifier:
     Every hypothesis shares one prepared pair, so the voxel levels and their normals are built once, not per guess.
     """
 
-    def __init__(self, prepared: Prepared, config: CoarseConfig, voxel: float | None = None):
+    def __init__(self, prepared: Prepared, config: CoarseConfig, voxel: float | None = None, tight: bool = False):
         self.voxel = voxel or pair_voxel_mm(prepared.target, config.verify_points)
         self.prepared = prepared
         self.icp = ICPConfig(
             method="point_to_plane",
             final_method="same",
-            coarse_point_to_point=1,  # the wider basin first: a hypothesis may be 10-20 deg off
+            # The wider basin first (a hypothesis may be 10-20 deg off), unless it is a pose known to be close.
+            coarse_point_to_point=0 if tight else 1,
             voxels_mm=[2.0 * self.voxel, self.voxel],
             final_level=False,
-            coarse_correspondence_factor=5.0,
+            coarse_correspondence_factor=config.verify_distance_voxels if tight else 5.0,
             correspondence_factor=config.verify_distance_voxels,
             max_iterations=config.verify_iterations,
             min_fitness=config.min_fitness,
@@ -108,6 +121,24 @@ class _Verifier:
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
         r = align_prepared(self.prepared.with_init(T), self.icp)
         return r.T_target_source, float(r.fitness), float(r.rmse_mm)
+
+
+class _BothWays:
+    """Verify a robot pose with both verifiers and keep the better fit, unless it turned the pose `margin_deg` more
+    than the other did (see CoarseConfig.prior_verification): for a pose known to a degree or two, the larger turn is
+    a walk along a direction the geometry does not hold, not a correction."""
+
+    def __init__(self, wide: _Verifier, tight: _Verifier, margin_deg: float):
+        self.verifiers, self.margin_deg = (wide, tight), margin_deg
+
+    def __call__(self, T: np.ndarray) -> tuple[np.ndarray, float, float]:
+        results = sorted((v(T) for v in self.verifiers), key=lambda r: -r[1])  # best fit first
+
+        def turn(r) -> float:
+            return se3.geodesic_rotation_error_deg(r[0][:3, :3], T[:3, :3])
+
+        best, other = results
+        return other if turn(other) + self.margin_deg < turn(best) else best
 
 
 def _leader(hypotheses: list[dict]) -> dict:
@@ -274,9 +305,13 @@ def coarse_align(
     hypotheses: list[dict] = []
     timings: dict[str, float] = {}
 
+    tight = _Verifier(p, config, verify.voxel, tight=True)
+    both = _BothWays(verify, tight, config.prior_turn_margin_deg)
+    verify_prior = {"wide": verify, "tight": tight, "both": both}[config.prior_verification]
+
     def add(name: str, T: np.ndarray, **info) -> None:
         t = time.perf_counter()
-        T_ref, fitness, rmse = verify(T)
+        T_ref, fitness, rmse = (verify_prior if name == "prior" else verify)(T)
         timings[f"verify_{name}"] = time.perf_counter() - t
         hypotheses.append(
             {"name": name, "fitness": fitness, "rmse_mm": rmse, "T_target_source": se3.as_list(T_ref),
