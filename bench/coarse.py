@@ -165,6 +165,7 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
 
 SCANNER_SO3 = "uniform_so3_scanner"
+RECALL_ROT_DEG, RECALL_GT_MM = 1.0, 1.0  # registered: as bench medpnet's recall
 
 
 def _pipeline_on_misses(pairs: list, row: dict) -> dict:
@@ -189,6 +190,38 @@ def _pipeline_on_misses(pairs: list, row: dict) -> dict:
         "pipeline_unflagged_misses": sum(not (o["review"] or o["error"]) for o in wrong),
         "pipeline_on_coarse_misses": outcomes,
     }
+
+
+def _pipeline_with_prior(pairs: list, progress=None) -> dict:
+    """The whole pipeline with the robot-pose prior, as the nightly flow registers each pair: where the pose ends,
+    how many are registered (rotation <= 1 deg, GT point RMSE <= 1 mm), flagged, or wrong without a flag."""
+    from registration.pipeline import PipelineConfig, load_models, register
+
+    config = PipelineConfig()
+    models = load_models(config)
+    Ts, secs, flags, gt = [], [], [], []
+    for k, pair in enumerate(pairs):
+        res, s = _timed(lambda p=pair, k=k: register(p.source, p.target, config, models, robot_prior(p, k)))
+        Ts.append(res.T_target_source)
+        secs.append(s)
+        flags.append(bool(res.review or res.error))
+        # The clean rows are dropped from these pairs; the point RMSE of two transforms needs no clean rows.
+        gt.append(metrics.gt_point_rmse_mm(pair.source, res.T_target_source, pair.T_target_source))
+        if progress:
+            progress(1)
+    row = _row("pipeline_prior", SCANNER_SO3, Ts, pairs, secs)
+    rot = np.array([metrics.rotation_error_deg(T, p.T_target_source) for T, p in zip(Ts, pairs, strict=True)])
+    gt, flags = np.array(gt), np.array(flags)
+    wrong = (rot > RECALL_ROT_DEG) | (gt > RECALL_GT_MM)
+    row.update({
+        "recall": float(np.mean(~wrong)),
+        "gt_rmse_median_mm": float(np.median(gt)),
+        "flagged": float(np.mean(flags)),
+        "misses": int(wrong.sum()),
+        "misses_flagged": int((wrong & flags).sum()),
+        "unflagged_over_0_1_mm": int(((gt > 0.1) & ~flags).sum()),
+    })  # fmt: skip
+    return row
 
 
 def _timed(fn):
@@ -277,6 +310,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     dense_rows = table_rows(SCANNER_SO3, dense_pairs, models, ["coarse_stage", "coarse_stage_prior"], n_dense, progress)
     dense_rows[0].update(_pipeline_on_misses(dense_pairs, dense_rows[0]))
     rows += dense_rows
+    rows.append(_pipeline_with_prior(dense_pairs, progress))
     attention = attention_costs([1024, 2048, 4096], quick, models["efficient_dcp"].net.cfg)
 
     def get(method, condition, key):
@@ -321,6 +355,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "coarse_stage_prior_within_10deg_uniform_so3_scanner": get("coarse_stage_prior", SCANNER_SO3, "within_10deg"),
         "pipeline_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_within_10deg"),
         "pipeline_unflagged_misses_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_unflagged_misses"),
+        "pipeline_prior_within_10deg_uniform_so3_scanner": get("pipeline_prior", SCANNER_SO3, "within_10deg"),
+        "pipeline_prior_recall_uniform_so3_scanner": get("pipeline_prior", SCANNER_SO3, "recall"),
+        "pipeline_prior_unflagged_misses_uniform_so3_scanner": get("pipeline_prior", SCANNER_SO3, "misses")
+        - get("pipeline_prior", SCANNER_SO3, "misses_flagged"),
     }
     result = {
         "rows": rows,

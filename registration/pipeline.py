@@ -52,6 +52,12 @@ class PipelineConfig(Config):
     prior_min_fitness_ratio: float = Field(
         0.7, ge=0, le=1, description="the prior verifies when its fitness is at least this x the winner's"
     )
+    # A robot reports the view to a degree or two: a winner 9.4 deg from a prior that verified in place was a 6k-point
+    # pump body 14.7 deg off the truth (the prior 0.5 deg), so between this and prior_max_rotation_deg the prior wins
+    # too, and only a winner within this of it "agrees" (its ambiguity flag is cleared).
+    prior_agree_deg: float = Field(
+        5.0, gt=0, description="a winner within this of the prior agrees with it; further, a prior that verifies wins"
+    )
     # Off by default. The ICP channel's wide first level (0.04 of the diagonal, point-to-point) is for coarse poses
     # 10-20 deg off; from a kept robot pose 2 deg off it turned 200k-point pump bodies about the bore (17, 61 and 4.5
     # deg; NDT held the truth). Started at the verified voxel (1.0) ICP ended within 0.01 deg on those, but over 60
@@ -116,8 +122,9 @@ def sample_mesh(
 def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     """Keep the robot-pose hypothesis when it verifies within `prior_fitness_slack` of the winner, or when the winner
     is further than `prior_max_rotation_deg` from it and the prior verified in place (its short ICP moved it less
-    than that) with at least `prior_min_fitness_ratio` of the winner's fitness. A winner within that angle of the
-    prior is what the robot reports: it stays, no longer ambiguous.
+    than that) with at least `prior_min_fitness_ratio` of the winner's fitness, and also when the winner is further
+    than `prior_agree_deg` from it on those terms. A winner within `prior_agree_deg` of the prior is what the robot
+    reports: it stays, no longer ambiguous.
 
     A one-sided scan of a near-symmetric part fits its flip as well (measured: 180 deg off at the same fitness
     against a CAD model) or better (a quarter turn of a pump body); geometry cannot tell them apart, the robot pose
@@ -141,9 +148,9 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     fits = prior_fitness >= config.prior_min_fitness_ratio * coarse.fitness
     if prior_fitness >= coarse.fitness - config.prior_fitness_slack:
         why = f"within {config.prior_fitness_slack} of the best"
-    elif gate is not None and moved <= gate and fits and apart > gate:
-        why = f"the winner is {apart:.0f} deg from it: a symmetry"
-    elif gate is not None and apart <= gate:
+    elif gate is not None and moved <= gate and fits and apart > min(gate, config.prior_agree_deg):
+        why = f"the winner is {apart:.0f} deg from it: a symmetry, or a turn the geometry does not hold"
+    elif apart <= config.prior_agree_deg:
         # The geometry's choice is where the robot says the part is: the prior settles the ambiguity for it.
         if coarse.extra.get("ambiguous"):
             coarse.extra["ambiguous"] = None

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from bench.coarse import _pairs, _pipeline_on_misses
+from bench.coarse import _pairs, _pipeline_on_misses, _pipeline_with_prior
 
 
 def test_pipeline_on_misses_registers_each_listed_pair_and_counts_the_wrong_and_the_unflagged():
@@ -18,3 +18,12 @@ def test_pipeline_on_misses_registers_each_listed_pair_and_counts_the_wrong_and_
     # No misses listed: nothing run, every pair counts as within 10 deg.
     none = _pipeline_on_misses(pairs, {})
     assert none["pipeline_on_coarse_misses"] == [] and none["pipeline_within_10deg"] == 1.0
+
+
+def test_pipeline_with_prior_registers_every_pair_from_its_robot_pose():
+    pairs = _pairs(2, "uniform", 20_000, 10_000, light=True)
+    row = _pipeline_with_prior(pairs)
+    assert row["method"] == "pipeline_prior" and row["pairs"] == 2
+    # Both uniform-SO(3) pairs registered from the robot pose: recall counts rotation <= 1 deg and GT <= 1 mm.
+    assert row["recall"] == 1.0 and row["misses"] == 0 and row["within_10deg"] == 1.0
+    assert row["gt_rmse_median_mm"] < 0.1 and row["unflagged_over_0_1_mm"] == 0
