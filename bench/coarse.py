@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import write_results
+from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
@@ -165,17 +165,15 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
 
 SCANNER_SO3 = "uniform_so3_scanner"
-RECALL_ROT_DEG, RECALL_GT_MM = 1.0, 1.0  # registered: as bench medpnet's recall
 
 
-def _pipeline_on_misses(pairs: list, row: dict) -> dict:
+def _pipeline_on_misses(pairs: list, row: dict, pipeline: tuple) -> dict:
     """The whole pipeline (coarse, ICP || NDT, fusion, the final visibility review) on the coarse stage's misses:
     what a user gets for them. A pair the stage landed within 10 deg the fine stage takes to the truth (the
-    table 4 protocol), so only the misses are rerun."""
-    from registration.pipeline import PipelineConfig, load_models, register
+    table 4 protocol), so only the misses are rerun. `pipeline`: (PipelineConfig, Models) from `_pipeline`."""
+    from registration.pipeline import register
 
-    config = PipelineConfig()
-    models = load_models(config)
+    config, models = pipeline
     outcomes = []
     for miss in row.get("failures_detail", []):
         pair = pairs[miss["pair"]]
@@ -192,13 +190,12 @@ def _pipeline_on_misses(pairs: list, row: dict) -> dict:
     }
 
 
-def _pipeline_with_prior(pairs: list, progress=None) -> dict:
+def _pipeline_with_prior(pairs: list, pipeline: tuple, progress=None) -> dict:
     """The whole pipeline with the robot-pose prior, as the nightly flow registers each pair: where the pose ends,
     how many are registered (rotation <= 1 deg, GT point RMSE <= 1 mm), flagged, or wrong without a flag."""
-    from registration.pipeline import PipelineConfig, load_models, register
+    from registration.pipeline import register
 
-    config = PipelineConfig()
-    models = load_models(config)
+    config, models = pipeline
     Ts, secs, flags, gt = [], [], [], []
     for k, pair in enumerate(pairs):
         res, s = _timed(lambda p=pair, k=k: register(p.source, p.target, config, models, robot_prior(p, k)))
@@ -212,7 +209,7 @@ def _pipeline_with_prior(pairs: list, progress=None) -> dict:
     row = _row("pipeline_prior", SCANNER_SO3, Ts, pairs, secs)
     rot = np.array([metrics.rotation_error_deg(T, p.T_target_source) for T, p in zip(Ts, pairs, strict=True)])
     gt, flags = np.array(gt), np.array(flags)
-    wrong = (rot > RECALL_ROT_DEG) | (gt > RECALL_GT_MM)
+    wrong = (rot > RECALL_ROT_DEG) | (gt > RECALL_RMSE_MM)
     row.update({
         "recall": float(np.mean(~wrong)),
         "gt_rmse_median_mm": float(np.median(gt)),
@@ -222,6 +219,14 @@ def _pipeline_with_prior(pairs: list, progress=None) -> dict:
         "unflagged_over_0_1_mm": int(((gt > 0.1) & ~flags).sum()),
     })  # fmt: skip
     return row
+
+
+def _pipeline() -> tuple:
+    """The default PipelineConfig and its loaded models, once for the scanner-density rows."""
+    from registration.pipeline import PipelineConfig, load_models
+
+    config = PipelineConfig()
+    return config, load_models(config)
 
 
 def _timed(fn):
@@ -308,9 +313,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     n_dense, dense_points = (2, 20_000) if quick else (n_so3, 200_000)
     dense_pairs = _pairs(n_dense, "uniform", dense_points, 10_000, light=True)
     dense_rows = table_rows(SCANNER_SO3, dense_pairs, models, ["coarse_stage", "coarse_stage_prior"], n_dense, progress)
-    dense_rows[0].update(_pipeline_on_misses(dense_pairs, dense_rows[0]))
+    pipeline = _pipeline()
+    dense_rows[0].update(_pipeline_on_misses(dense_pairs, dense_rows[0], pipeline))
     rows += dense_rows
-    rows.append(_pipeline_with_prior(dense_pairs, progress))
+    rows.append(_pipeline_with_prior(dense_pairs, pipeline, progress))
     attention = attention_costs([1024, 2048, 4096], quick, models["efficient_dcp"].net.cfg)
 
     def get(method, condition, key):

@@ -1,4 +1,4 @@
-"""What every benchmark shares: writing its JSON atomically."""
+"""What every benchmark shares: writing its JSON atomically, and what counts as a registered pair."""
 
 from __future__ import annotations
 
@@ -6,6 +6,10 @@ import json
 from pathlib import Path
 
 from storage.clouds import atomic_path
+
+# Recall: a pair is registered when its rotation and ground-truth point RMSE are both within these.
+RECALL_ROT_DEG = 1.0
+RECALL_RMSE_MM = 1.0
 
 
 def write_results(out: str | Path, result: dict) -> dict:

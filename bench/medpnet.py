@@ -21,12 +21,10 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from bench.common import write_results
+from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
 from registration.fusion import ACCURACY_SETTING
 
-RECALL_ROT_DEG = 1.0
-RECALL_RMSE_MM = 1.0
 ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better channel
 # The fusion's accuracy setting (registration.fusion.ACCURACY_SETTING, `medpnet register --accuracy`: the symmetric
 # polish on every dense pair) is measured beside the default on the same channels. The default polishes one way, only
