@@ -74,8 +74,12 @@ class CoarseConfig(Config):
     # fitness on 2 (on one no hypothesis was near the truth); the truth scored 0.02-0.12 higher on the other 3.
     dense_points: int = Field(20_000, ge=100, description="raw source points of the finalists' dense fitness")
     dense_gate_spacings: float = Field(1.2, gt=0, description="the dense fitness's inlier distance (point spacings)")
+    # 0.8, not 0.7: a 200k-point flat cover's hypotheses all verified to one pose 5 deg off whose short ICP stalled
+    # (0.52 dense against 0.70 fine; the truth 0.89 dense), and its 180 deg flip out-scored it by dense fitness: the
+    # flip came back unflagged. At 0.8 the stalled pose is ranked by its fine fitness and flagged (the fine stage takes
+    # it from 5 deg); no other coarse pose or flag changed on 160 + 160 uniform-SO(3) pairs (6k, 200k) and 184 table 4.
     converged_dense_ratio: float = Field(
-        0.7, ge=0, le=1, description="dense / fine fitness below which the fine leader is unconverged (fine ranks)"
+        0.8, ge=0, le=1, description="dense / fine fitness below which the fine leader is unconverged (fine ranks)"
     )
     dense_screen_margin: float = Field(
         0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
