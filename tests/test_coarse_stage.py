@@ -248,3 +248,18 @@ def test_a_robot_pose_prior_is_verified_in_place_where_the_wide_first_level_turn
     assert tight.extra["chosen"] == wide.extra["chosen"] == "prior"
     assert metrics.rotation_error_deg(tight.T_target_source, p.T_target_source) < 1.0
     assert metrics.rotation_error_deg(wide.T_target_source, p.T_target_source) > 10.0
+
+
+def test_a_stalled_pose_is_not_outranked_by_its_flip_unflagged():
+    # `bench coarse`'s uniform-SO(3) pair 45 at the scanner's density (a flat cover, 200k points a view): every
+    # hypothesis verifies to one pose 5 deg off whose short ICP stalled (dense fitness 0.52 against 0.70 at the fine
+    # voxel), and its 180 deg flip pairs more raw points (0.75). The stalled pose is ranked by its fine fitness and
+    # flagged, and the fine stage takes it from there; at converged_dense_ratio 0.7 the flip came back unflagged.
+    from bench.coarse import TEST_SEED
+
+    p = make_pair(TEST_SEED + 10_045, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
+    assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]
+    flip = coarse_align(p.source, p.target, CoarseConfig(converged_dense_ratio=0.7))
+    assert metrics.rotation_error_deg(flip.T_target_source, p.T_target_source) > 170.0 and not flip.extra["ambiguous"]
