@@ -145,6 +145,14 @@ class _BothWays:
         return other if turn(other) + self.margin_deg < turn(best) else best
 
 
+def _prior_verifier(p: Prepared, config: CoarseConfig, wide: _Verifier):
+    """The verifier of a robot-pose prior (CoarseConfig.prior_verification), at the hypotheses' voxel."""
+    if config.prior_verification == "wide":
+        return wide
+    tight = _Verifier(p, config, wide.voxel, tight=True)
+    return tight if config.prior_verification == "tight" else _BothWays(wide, tight, config.prior_turn_margin_deg)
+
+
 def _leader(hypotheses: list[dict]) -> dict:
     """Highest verified fitness; within 0.01 of it, the lower residual."""
     top = max(h["fitness"] for h in hypotheses)
@@ -309,9 +317,7 @@ def coarse_align(
     hypotheses: list[dict] = []
     timings: dict[str, float] = {}
 
-    tight = _Verifier(p, config, verify.voxel, tight=True)
-    both = _BothWays(verify, tight, config.prior_turn_margin_deg)
-    verify_prior = {"wide": verify, "tight": tight, "both": both}[config.prior_verification]
+    verify_prior = _prior_verifier(p, config, verify) if prior_T_target_source is not None else verify
 
     def add(name: str, T: np.ndarray, **info) -> None:
         t = time.perf_counter()
