@@ -159,3 +159,16 @@ def test_shipped_weights_load_and_beat_identity_on_generated_pairs():
         err_net.append(metrics.rotation_error_deg(T, pair.T_target_source))
         err_id.append(metrics.rotation_error_deg(np.eye(4), pair.T_target_source))
     assert np.mean(err_net) < 0.5 * np.mean(err_id), (err_net, err_id)
+
+
+def test_predict_from_a_start_pose_is_the_network_on_the_posed_source():
+    # The coarse stage's rescue runs the network from the source's quarter turns (T_init): the same subsample, posed
+    # first, then the network the rest of the way.
+    from registration.synthetic import make_pair
+
+    p = make_pair(3_600_001, family="bracket", n_points=3000, noise_mm=0.05, rotation="uniform")
+    model = load_coarse_model()
+    T0 = se3.make_T(se3.rotation_about_axis(np.array([1.0, 2.0, 0.5]), 90.0), np.array([5.0, -3.0, 2.0]))
+    a = model.predict(p.source, p.target, T_init=T0)
+    b = model.predict(se3.apply(T0, p.source), p.target) @ T0
+    np.testing.assert_allclose(a, b, atol=1e-6)

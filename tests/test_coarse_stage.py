@@ -198,15 +198,20 @@ def test_the_dense_fitness_keeps_the_truth_a_quarter_turn_out_fits_at_the_verifi
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
 
 
-def test_a_finalist_that_stopped_short_is_ranked_by_fine_fitness_and_flagged():
+def test_a_finalist_that_stopped_short_is_refined_or_ranked_by_fine_fitness_and_flagged():
     # A table 4 flat cover (seed 10,022, 200k points): the truth's hypotheses verify to a pose 8.7 deg off that fits
-    # 0.82 at the fine voxel but 0.33 at a point spacing, its clean 180 deg flip 0.78 and 0.83. The dense fitness
-    # cannot rank a pose that has not converged: the fine fitness does, and the pose is flagged for review (the
-    # fine channels take this one to the truth).
+    # 0.82 at the fine voxel but 0.33 at a point spacing, its clean 180 deg flip 0.78 and 0.83. Refined at a point
+    # spacing the stalled pose comes to 1.7 deg and out-pairs the flip (0.86 against 0.83, close enough to be flagged).
     p = _table4_pair(10_022)
     r = coarse_align(p.source, p.target, CoarseConfig())
-    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
-    assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]
+    assert r.extra["timings"]["stalled_refines"] >= 1
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 3.0
+    assert r.extra["ambiguous"] and "flip" in r.extra["ambiguous"]
+    # Without the refinement the dense fitness cannot rank a pose that has not converged: the fine fitness does,
+    # and the pose is flagged for review (the fine channels take this one to the truth).
+    stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
+    assert metrics.rotation_error_deg(stalled.T_target_source, p.T_target_source) < 10.0
+    assert stalled.extra["ambiguous"] and "could not be ranked" in stalled.extra["ambiguous"]
 
 
 def test_a_quarter_turn_that_out_fits_the_truth_is_ruled_out_by_the_target_sensor():
@@ -250,16 +255,49 @@ def test_a_robot_pose_prior_is_verified_in_place_where_the_wide_first_level_turn
     assert metrics.rotation_error_deg(wide.T_target_source, p.T_target_source) > 10.0
 
 
-def test_a_stalled_pose_is_not_outranked_by_its_flip_unflagged():
+def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
     # `bench coarse`'s uniform-SO(3) pair 45 at the scanner's density (a flat cover, 200k points a view): every
     # hypothesis verifies to one pose 5 deg off whose short ICP stalled (dense fitness 0.52 against 0.70 at the fine
-    # voxel), and its 180 deg flip pairs more raw points (0.75). The stalled pose is ranked by its fine fitness and
-    # flagged, and the fine stage takes it from there; at converged_dense_ratio 0.7 the flip came back unflagged.
+    # voxel), and its 180 deg flip pairs more raw points (0.75). Taken on at 1.5 point spacings the stalled pose
+    # converges (dense 0.88) and wins unflagged; the flip puts source points in the target's free space.
     from bench.coarse import TEST_SEED
 
     p = make_pair(TEST_SEED + 10_045, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
     r = coarse_align(p.source, p.target, CoarseConfig())
-    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 10.0
-    assert r.extra["ambiguous"] and "could not be ranked" in r.extra["ambiguous"]
-    flip = coarse_align(p.source, p.target, CoarseConfig(converged_dense_ratio=0.7))
+    assert r.extra["timings"]["stalled_refines"] >= 1
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0 and not r.extra["ambiguous"]
+    # Without the refinement the stalled pose is ranked by its fine fitness and flagged (the fine stage takes it
+    # from 5 deg); at converged_dense_ratio 0.7 as well, the flip came back unflagged.
+    stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
+    assert metrics.rotation_error_deg(stalled.T_target_source, p.T_target_source) < 10.0
+    assert stalled.extra["ambiguous"] and "could not be ranked" in stalled.extra["ambiguous"]
+    flip = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0, converged_dense_ratio=0.7))
     assert metrics.rotation_error_deg(flip.T_target_source, p.T_target_source) > 170.0 and not flip.extra["ambiguous"]
+
+
+def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
+    # `bench coarse`'s uniform-SO(3) pair 19 at the scanner's density (a pump body, 200k points a view): the network,
+    # RANSAC and the principal frames all verify to poses 70 deg or more off, and the pick puts 7 % of the source in
+    # the target's free space. The network run again from the source's quarter turns lands one start within its
+    # 60 deg training range: that pose verifies best by far, unflagged, and it is the truth.
+    from bench.coarse import TEST_SEED
+
+    p = make_pair(TEST_SEED + 10_019, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    off = coarse_align(p.source, p.target, CoarseConfig(rescue_passes=0))
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 45.0
+    assert off.extra["visibility_violation"] > LIMIT and "rescue" not in off.extra["timings"]
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert "rescue" in r.extra["timings"] and r.extra["chosen"].startswith("network@q")
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert not r.extra["ambiguous"]
+
+
+def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():
+    from registration.coarse.stage import _quarter_turns
+
+    turns = _quarter_turns()
+    assert len(turns) == 24 and np.allclose(turns[0], np.eye(3))
+    for R in turns:
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.isclose(np.linalg.det(R), 1.0)
+    assert len({tuple(np.round(R, 6).ravel()) for R in turns}) == 24

@@ -299,8 +299,11 @@ class CoarseModel:
         centre: str | None = None,
         seed: int = 0,
         threads: int | None = 1,
+        T_init: np.ndarray | None = None,
     ) -> np.ndarray:
         """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source.
+
+        `T_init` poses the source before the first pass (the network then predicts the rest of the way).
 
         One torch thread by default: on shared cores two OpenMP threads spin-waiting were measured 30x slower.
         """
@@ -309,7 +312,7 @@ class CoarseModel:
         centre = centre or self.metadata.get("centre", "per_cloud")
         rng = np.random.default_rng(seed)
         src, tgt = subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
-        T = np.eye(4)
+        T = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
         for _ in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
             with torch.no_grad(), torch_threads(threads):

@@ -5,6 +5,7 @@ beyond the training range) is caught by the global fallback instead of being han
 
 from __future__ import annotations
 
+import itertools
 import time
 from typing import Literal
 
@@ -78,6 +79,9 @@ class CoarseConfig(Config):
     # (0.52 dense against 0.70 fine; the truth 0.89 dense), and its 180 deg flip out-scored it by dense fitness: the
     # flip came back unflagged. At 0.8 the stalled pose is ranked by its fine fitness and flagged (the fine stage takes
     # it from 5 deg); no other coarse pose or flag changed on 160 + 160 uniform-SO(3) pairs (6k, 200k) and 184 table 4.
+    stalled_refine_spacings: float = Field(
+        1.5, ge=0, description="a stalled finalist is refined at this voxel (point spacings) and re-scored; 0 = off"
+    )
     converged_dense_ratio: float = Field(
         0.8, ge=0, le=1, description="dense / fine fitness below which the fine leader is unconverged (fine ranks)"
     )
@@ -94,6 +98,14 @@ class CoarseConfig(Config):
     # Raw scans come off the scanner in its frame: a finalist that puts source points where the target's beams went
     # through (free space) or hit nothing (beyond the part's silhouette) is wrong, however well it overlaps.
     visibility: VisibilityConfig = Field(default_factory=VisibilityConfig)
+    visibility_tie_margin: float = Field(
+        0.0005, ge=0, description="finalists tied by dense fitness: those this much more ruled out than the least lose"
+    )
+    rescue_passes: int = Field(
+        1,
+        ge=0,
+        description="when the pick is ambiguous or ruled out: network passes from 23 quarter-turn starts (0 = off)",
+    )
 
 
 def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -294,6 +306,152 @@ def _round_axis_turns(
     return turns
 
 
+def _quarter_turns() -> list[np.ndarray]:
+    """The 24 rotations of the cube (identity first): every rotation is within 63 deg of one of them."""
+    turns = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            if np.linalg.det(R) > 0:
+                turns.append(R)
+    return sorted(turns, key=lambda R: -np.trace(R))
+
+
+def _decide(
+    p: Prepared, hypotheses: list[dict], config: CoarseConfig, voxel: float, target_is_scan: bool, timings: dict
+) -> tuple[dict, str | None]:
+    """The chosen hypothesis (at its re-scored pose) and why it is ambiguous, or None.
+
+    Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features (holes, bosses,
+    ribs) break the near-symmetries; the highest dense fitness wins, ties to the lower residual. A hypothesis already
+    re-scored (the rescue decides a second time over more hypotheses) keeps its scores.
+    """
+    top = max(h["fitness"] for h in hypotheses)
+    finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
+    fine_voxel = voxel / config.fine_factor
+    # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
+    # when all finalists are one pose there is nothing to decide (0.13-0.16 s of the 200k-point budget saved).
+    groups: list[tuple[np.ndarray, list[dict]]] = []
+    for h in finalists:
+        T_h = se3.from_list(h["T_target_source"])
+        group = next((g for g in groups if se3.max_motion_mm(g[0], T_h, p.extent_mm) < 0.1 * fine_voxel), None)
+        if group is None:
+            groups.append((T_h, [h]))
+        else:
+            group[1].append(h)
+    gate = config.dense_gate_spacings * p.spacing_mm
+    if len(groups) > 1 and config.fine_factor > 1:
+        t = time.perf_counter()
+        # Screened first at their verified poses (a kNN query each): a flip 0.1 below the best there was never the
+        # truth on 96 table 4 pairs (the truth screened 0.04-0.07 below a wrong pose at most), and each fine
+        # verification it saves costs 0.1-0.2 s at 200k points. The leader (top verified fitness) is never dropped:
+        # a flat cover's truth verified 8 mm off screened 0.31 against its flip's 0.79, and its fine pose wins.
+        screen = [_group_score(g[1], "screen_dense_fitness", lambda T=g[0]: _dense_fitness(p, T, gate,
+                                                                                            config.dense_points // 4))
+                  for g in groups]  # fmt: skip
+        lead = _leader(finalists)
+        groups = [
+            g for g, d in zip(groups, screen, strict=True)
+            if d >= max(screen) - config.dense_screen_margin or any(h is lead for h in g[1])
+        ]  # fmt: skip
+        timings["dense_screen"] = timings.get("dense_screen", 0.0) + time.perf_counter() - t
+    if len(groups) > 1 and config.fine_factor > 1:
+        fine = _Verifier(p, config, voxel=fine_voxel)
+        t = time.perf_counter()
+        runs = 0
+        for T_g, members in groups:
+            done = next((h for h in members if "dense_fitness" in h), None)
+            if done is None:
+                T_f, f_fit, f_rmse = fine(T_g)
+                dense = _dense_fitness(p, T_f, gate, config.dense_points)
+                if dense < config.converged_dense_ratio * f_fit and config.stalled_refine_spacings > 0:
+                    T_f, f_fit, f_rmse, dense = _refine_stalled(p, config, fine, T_f, (f_fit, f_rmse, dense), gate)
+                    timings["stalled_refines"] = timings.get("stalled_refines", 0) + 1
+                done = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f),
+                        "dense_fitness": dense}  # fmt: skip
+                runs += 1
+            keys = ("fine_fitness", "fine_rmse_mm", "fine_T_target_source", "dense_fitness")
+            for h in members:
+                h.update({k: done[k] for k in keys})
+        timings["fine_rescore_runs"] = timings.get("fine_rescore_runs", 0) + runs
+        timings["fine_rescore"] = timings.get("fine_rescore", 0.0) + time.perf_counter() - t
+        rescored = [h for h in finalists if "dense_fitness" in h]
+        top_f = max(h["fine_fitness"] for h in rescored)
+        fine_lead = min((h for h in rescored if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
+        # The dense fitness ranks converged poses. A best-fitting finalist that scores far lower at a point spacing
+        # than at two fine voxels stopped short (a flat cover 8.7 deg off, 0.33 against 0.82: the fine channels
+        # take it to the truth from there, its clean 180 deg flip scored 0.83): then the fine fitness ranks, flagged.
+        unconverged = fine_lead["dense_fitness"] < config.converged_dense_ratio * fine_lead["fine_fitness"]
+        if unconverged:
+            best = fine_lead
+        else:
+            if target_is_scan:
+                t = time.perf_counter()
+                for _, members in groups:
+                    T_f = se3.from_list(members[0]["fine_T_target_source"])
+                    _group_score(members, "visibility_violation", lambda T=T_f: pose_violation(p, T, config.visibility))
+                timings["visibility"] = timings.get("visibility", 0.0) + time.perf_counter() - t
+            # A pose the target's sensor rules out does not compete while one it allows remains. When it rules out
+            # all of them, the least ruled out competes: on a uniform-SO(3) pump body RANSAC's pose 0.8 deg off (0.5 %)
+            # lost by dense fitness to a principal-frame pose 14 deg off (1.9 %); on 128 table 4 pairs where all were
+            # ruled out (slid poses, one 4.7 deg off) the least ruled out was also the densest.
+            ranked = [h for h in rescored if not _ruled_out(h, config)]
+            if not ranked:
+                least = min(h.get("visibility_violation") or 0.0 for h in rescored)
+                ranked = [h for h in rescored if (h.get("visibility_violation") or 0.0) <= least]
+            top_d = max(h["dense_fitness"] for h in ranked)
+            # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
+            tied = [h for h in ranked if h["dense_fitness"] >= top_d - 0.01]
+            # Among those, the sensor's word first: a 200k-point pump body's wrong pose (0.924 dense, 0.1 % of it in
+            # the target's free space) tied with the truth (0.920, none).
+            least = min(h.get("visibility_violation") or 0.0 for h in tied)
+            tied = [h for h in tied if (h.get("visibility_violation") or 0.0) <= least + config.visibility_tie_margin]
+            best = min(tied, key=lambda h: h["fine_rmse_mm"])
+        best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
+                "T_target_source": best["fine_T_target_source"]}  # fmt: skip
+    else:
+        best, unconverged = _leader(hypotheses), False  # the screen never drops the leader's pose
+    ambiguous = None
+    if best["name"] != "prior" and unconverged:
+        ambiguous = (
+            f"{best['name']} fits {best['fine_fitness']:.3f} at the fine voxel but only {best['dense_fitness']:.3f} "
+            "at a point spacing: the finalists could not be ranked at full resolution; pass a robot-pose prior"
+        )
+    elif best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
+        ambiguous = _ambiguous(best, finalists, config)
+        if ambiguous is None and config.weak_rotation_voxels > 0:
+            t = time.perf_counter()
+            ambiguous = _weak_rotation(p, se3.from_list(best["T_target_source"]), fine_voxel, config)
+            timings["weak_rotation"] = timings.get("weak_rotation", 0.0) + time.perf_counter() - t
+    return best, ambiguous
+
+
+def _refine_stalled(p: Prepared, config: CoarseConfig, fine: _Verifier, T_f: np.ndarray, scores: tuple, gate: float):
+    """A finalist whose short ICP stalled (dense fitness far below its fine fitness), taken on at about a point
+    spacing and scored again at the fine voxel; its first scores stand unless that pairs more raw points.
+
+    A flat cover's truth stalls 5-7 deg off at the fine voxel (dense 0.50 against 0.79 fine), where its 180 deg
+    flip converges and wins by dense fitness; 30 iterations at 1.5 spacings take it to 0.01 deg (dense 0.91).
+    ~1 s at 200k points, on 3 of 224 pairs (uniform SO(3) and 60 deg per axis).
+    """
+    deep = _Verifier(p, config.model_copy(update={"verify_iterations": 2 * config.verify_iterations}),
+                     voxel=config.stalled_refine_spacings * p.spacing_mm)  # fmt: skip
+    T_d, _, _ = deep(T_f)
+    # Scored in place (point-to-plane within 2 fine voxels): the fine verifier's wide first level walks it back.
+    T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine.voxel, tight=True)(T_d)
+    dense_d = _dense_fitness(p, T_d, gate, config.dense_points)
+    return (T_d, fit_d, rmse_d, dense_d) if dense_d > scores[2] else (T_f, *scores)
+
+
+def _group_score(members: list[dict], key: str, score) -> float:
+    """A group's `key`: the value one of its members already has, else score() given to all of them."""
+    value = next((h[key] for h in members if key in h), None) if any(key in h for h in members) else score()
+    for h in members:
+        h[key] = value
+    return value
+
+
 def coarse_align(
     source: np.ndarray,
     target: np.ndarray,
@@ -380,94 +538,26 @@ def coarse_align(
             add(f"{lead['name']}+flip_{axis_name}", F @ T_lead)
         for turn_name, F in _round_axis_turns(target, config.round_axis_ratio, config.round_axis_turns_deg):
             add(f"{lead['name']}+{turn_name}", F @ T_lead)
-    # Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features
-    # (holes, bosses, ribs) break the near-symmetries; the highest dense fitness wins, ties to the lower residual.
-    top = max(h["fitness"] for h in hypotheses)
-    finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
-    fine_voxel = verify.voxel / config.fine_factor
-    # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
-    # when all finalists are one pose there is nothing to decide (0.13-0.16 s of the 200k-point budget saved).
-    groups: list[tuple[np.ndarray, list[dict]]] = []
-    for h in finalists:
-        T_h = se3.from_list(h["T_target_source"])
-        group = next((g for g in groups if se3.max_motion_mm(g[0], T_h, p.extent_mm) < 0.1 * fine_voxel), None)
-        if group is None:
-            groups.append((T_h, [h]))
-        else:
-            group[1].append(h)
-    gate = config.dense_gate_spacings * p.spacing_mm
-    if len(groups) > 1 and config.fine_factor > 1:
+    best, ambiguous = _decide(p, hypotheses, config, verify.voxel, target_is_scan, timings)
+    if (
+        config.rescue_passes
+        and config.use_network
+        and best["name"] != "prior"
+        and (ambiguous or _ruled_out(best, config))
+    ):
+        # The network is trained to 60 deg; from the 23 other quarter-turn starts of the source it covers SO(3)
+        # (no rotation is more than 63 deg from one). RANSAC and the principal frames give the same few poses
+        # on a near-symmetric part; the network from these starts found the truth within 20 deg on 7 of 9 misses.
         t = time.perf_counter()
-        # Screened first at their verified poses (a kNN query each): a flip 0.1 below the best there was never the
-        # truth on 96 table 4 pairs (the truth screened 0.04-0.07 below a wrong pose at most), and each fine
-        # verification it saves costs 0.1-0.2 s at 200k points. The leader (top verified fitness) is never dropped:
-        # a flat cover's truth verified 8 mm off screened 0.31 against its flip's 0.79, and its fine pose wins.
-        screen = [_dense_fitness(p, T_g, gate, config.dense_points // 4) for T_g, _ in groups]
-        for (_, members), d in zip(groups, screen, strict=True):
-            for h in members:
-                h["screen_dense_fitness"] = d
-        lead = _leader(finalists)
-        groups = [
-            g for g, d in zip(groups, screen, strict=True)
-            if d >= max(screen) - config.dense_screen_margin or any(h is lead for h in g[1])
-        ]  # fmt: skip
-        timings["dense_screen"] = time.perf_counter() - t
-    if len(groups) > 1 and config.fine_factor > 1:
-        fine = _Verifier(p, config, voxel=fine_voxel)
-        t = time.perf_counter()
-        for T_g, members in groups:
-            T_f, f_fit, f_rmse = fine(T_g)
-            dense = _dense_fitness(p, T_f, gate, config.dense_points)
-            for h in members:
-                h.update({"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f),
-                          "dense_fitness": dense})  # fmt: skip
-        timings["fine_rescore_runs"] = len(groups)
-        timings["fine_rescore"] = time.perf_counter() - t
-        rescored = [h for h in finalists if "dense_fitness" in h]
-        top_f = max(h["fine_fitness"] for h in rescored)
-        fine_lead = min((h for h in rescored if h["fine_fitness"] >= top_f - 0.01), key=lambda h: h["fine_rmse_mm"])
-        # The dense fitness ranks converged poses. A best-fitting finalist that scores far lower at a point spacing
-        # than at two fine voxels stopped short (a flat cover 8.7 deg off, 0.33 against 0.82: the fine channels
-        # take it to the truth from there, its clean 180 deg flip scored 0.83): then the fine fitness ranks, flagged.
-        unconverged = fine_lead["dense_fitness"] < config.converged_dense_ratio * fine_lead["fine_fitness"]
-        if unconverged:
-            best = fine_lead
-        else:
-            if target_is_scan:
-                t = time.perf_counter()
-                for _, members in groups:
-                    T_f = se3.from_list(members[0]["fine_T_target_source"])
-                    violation = pose_violation(p, T_f, config.visibility)  # None: the test does not apply
-                    for h in members:
-                        h["visibility_violation"] = violation
-                timings["visibility"] = time.perf_counter() - t
-            # A pose the target's sensor rules out does not compete while one it allows remains. When it rules out
-            # all of them, the least ruled out competes: on a uniform-SO(3) pump body RANSAC's pose 0.8 deg off (0.5 %)
-            # lost by dense fitness to a principal-frame pose 14 deg off (1.9 %); on 128 table 4 pairs where all were
-            # ruled out (slid poses, one 4.7 deg off) the least ruled out was also the densest.
-            ranked = [h for h in rescored if not _ruled_out(h, config)]
-            if not ranked:
-                least = min(h.get("visibility_violation") or 0.0 for h in rescored)
-                ranked = [h for h in rescored if (h.get("visibility_violation") or 0.0) <= least]
-            top_d = max(h["dense_fitness"] for h in ranked)
-            # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
-            best = min((h for h in ranked if h["dense_fitness"] >= top_d - 0.01), key=lambda h: h["fine_rmse_mm"])
-        best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
-                "T_target_source": best["fine_T_target_source"]}  # fmt: skip
-    else:
-        best, unconverged = _leader(hypotheses), False  # the screen never drops the leader's pose
-    ambiguous = None
-    if best["name"] != "prior" and unconverged:
-        ambiguous = (
-            f"{best['name']} fits {best['fine_fitness']:.3f} at the fine voxel but only {best['dense_fitness']:.3f} "
-            "at a point spacing: the finalists could not be ranked at full resolution; pass a robot-pose prior"
-        )
-    elif best["name"] != "prior":  # a verified robot pose settles what the geometry cannot
-        ambiguous = _ambiguous(best, finalists, config)
-        if ambiguous is None and config.weak_rotation_voxels > 0:
-            t = time.perf_counter()
-            ambiguous = _weak_rotation(p, se3.from_list(best["T_target_source"]), fine_voxel, config)
-            timings["weak_rotation"] = time.perf_counter() - t
+        model = model or load_coarse_model(config.model_path)
+        c = source.mean(axis=0)
+        for k, R in enumerate(_quarter_turns()[1:], start=1):
+            T_net = model.predict(source, target, n_points=config.n_points, iterations=config.rescue_passes,
+                                  sampling=config.sampling, threads=config.torch_threads,
+                                  T_init=se3.make_T(R, c - R @ c))  # fmt: skip
+            add(f"network@q{k}", T_net, model_version=model.version)
+        timings["rescue"] = time.perf_counter() - t
+        best, ambiguous = _decide(p, hypotheses, config, verify.voxel, target_is_scan, timings)
     converged = best["fitness"] >= config.min_fitness
     return StageResult(
         method="coarse",
