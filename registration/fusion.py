@@ -135,7 +135,19 @@ class FusionConfig(Config):
         3.0, ge=0, description="first polish gate = this x the channels' disagreement, within polish_gates_spacings"
     )
     polish_max_associations: int = Field(
-        3, ge=1, description="nearest-neighbour associations per polish gate (each solved to its minimum)"
+        4, ge=1, description="nearest-neighbour associations per polish gate (each solved to its minimum)"
+    )
+    # A slide along a weakly held direction (a manifold's axis, a box along its faces) shrinks by only a fraction per
+    # association, under the 0.05-spacing move that used to end a gate after one: the one-way polish stopped 100-300
+    # um short on 5 of 192 table 4 pairs. Associating again down to 0.02 spacings (4 associations a gate at most,
+    # not 3) and jumping to where two same-way steps' geometric series ends (registration.icp.polish_point_to_plane
+    # `extrapolate`) took those 192 pairs' GT RMS (under 1 mm) from 37.0 to 18.5 um, pairs past 0.05 mm 7 -> 3, for
+    # +0.09 s a pair on average (the polished ones only).
+    polish_reassociate_spacings: float = Field(
+        0.02, gt=0, description="one-way polish: associate again while the points moved more than this (spacings)"
+    )
+    polish_extrapolate: float = Field(
+        8.0, ge=0, description="one-way polish: jump ahead along repeated steps, at most this many (0 = off)"
     )
     # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
     # midpoint, about 2.5x the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
@@ -922,6 +934,7 @@ def _polish(
         gates = _refine_gates(disagreement, spacing, config, len(channels))
         T_pol = polish_point_to_plane(
             source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
+            reassociate_spacings=config.polish_reassociate_spacings, extrapolate=config.polish_extrapolate,
             target_index=index,
         )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})

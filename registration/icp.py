@@ -383,6 +383,7 @@ def polish_point_to_plane(
     target_index: KnnIndex | None = None,
     target_normals: np.ndarray | None = None,
     normals: Literal["all", "touched"] = "all",
+    extrapolate: float = 0.0,
 ) -> np.ndarray:
     """Full-resolution point-to-plane ICP from an already close pose: every point, 20-neighbour normals, gates of a
     point spacing or so. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
@@ -400,6 +401,9 @@ def polish_point_to_plane(
     `target_index` is a prebuilt kNN index of `target` (the fusion's residual surface has one); `target_normals`
     replaces the normal estimate; `normals="touched"` estimates them (the same neighbourhoods) only for the target
     points a correspondence uses, as they first are: cheaper when a source sample touches a small part of the target.
+    `extrapolate` > 0: where two successive associations step the same way (a slide along a weakly held direction,
+    which each association shortens only by a fraction), jump ahead to where that geometric series ends, at most this
+    many steps; the next association checks the jump.
     """
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
@@ -415,7 +419,10 @@ def polish_point_to_plane(
     # Lazy: which target points have their normal yet (None: all have).
     known = None if target_normals is not None or normals == "all" else np.zeros(len(target), dtype=bool)
     T = np.asarray(T_target_source, dtype=np.float64).copy()
+    c = target.mean(axis=0)
+    C, C_inv = se3.make_T(t=c), se3.make_T(t=-c)
     for gate in gates_spacings:
+        previous = None
         for _ in range(max_associations):
             q = se3.apply(T, source)
             idx, d2 = nearest(target_index, q)
@@ -434,7 +441,16 @@ def polish_point_to_plane(
             p, y, n = source[keep], target[idx[keep]], n_idx[keep]
             T_new = _point_to_plane_fixed(p, y, n, T, gauss_newton_steps)
             moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_new, p) - q[keep]) ** 2, axis=1))))
+            step = se3.log_se3(C_inv @ T_new @ se3.invert(T) @ C)  # the step as a twist about the target's centroid
             T = T_new
+            if extrapolate > 0 and previous is not None:
+                ratio = float(np.linalg.norm(step) / max(np.linalg.norm(previous), 1e-30))
+                cos = float(step @ previous) / max(float(np.linalg.norm(step) * np.linalg.norm(previous)), 1e-30)
+                if cos > 0.9 and ratio < 0.95:
+                    T = C @ se3.exp_se3(min(ratio / (1.0 - ratio), extrapolate) * step) @ C_inv @ T
+                    previous = None
+                    continue
+            previous = step
             if moved < reassociate_spacings * spacing_mm:
                 break
     return T

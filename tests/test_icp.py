@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from registration import metrics, se3
-from registration.icp import ICPConfig, multiscale_icp
+from registration.icp import ICPConfig, multiscale_icp, polish_point_to_plane
 from registration.synthetic import make_pair
 
 OFFSET = {"rotation": "fixed", "rotation_deg": 10.0, "translation": "fixed", "translation_mm": 50.0}
@@ -103,3 +103,25 @@ def test_a_verified_start_begins_the_pyramid_at_its_voxel():
     for r in (verified, plain):
         assert r.converged, r.message
         assert metrics.gt_point_rmse_mm(p.clean_source, r.T_target_source, p.T_target_source) < 0.05
+
+
+def test_the_polish_extrapolates_a_slide_along_a_weakly_held_axis():
+    # `bench medpnet`'s noisy pair 20 (a manifold, 200k points a view), slid 0.3 mm along its long axis: only the
+    # flanges hold that direction, so each association takes back a fraction of the slide and the gate ends after a
+    # few (91 um left). Jumping to where the same-way steps' geometric series ends leaves 19 um.
+    from registration.preprocess import prepare
+
+    p = make_pair(20_020, n_points=200_000, noise_mm=0.1, rotation="per_axis", max_rotation_deg=60.0,
+                  translation="uniform", max_translation_mm=150.0)  # fmt: skip
+    spacing = prepare(p.source, p.target, None).spacing_mm
+    centred = p.target[::20] - p.target.mean(axis=0)
+    long_axis = np.linalg.eigh(np.cov(centred.T))[1][:, 2]
+    start = se3.make_T(t=0.3 * long_axis) @ p.T_target_source
+
+    def gt_um(T):
+        return 1000.0 * metrics.gt_point_rmse_mm(p.clean_source, T, p.T_target_source)
+
+    plain = polish_point_to_plane(p.source, p.target, start, spacing, reassociate_spacings=0.05, max_associations=3)
+    jumped = polish_point_to_plane(p.source, p.target, start, spacing, reassociate_spacings=0.02, max_associations=4,
+                                   extrapolate=8.0)  # fmt: skip
+    assert gt_um(jumped) < 40.0 and gt_um(plain) > 2.0 * gt_um(jumped)
