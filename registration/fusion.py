@@ -144,10 +144,10 @@ class FusionConfig(Config):
     # `extrapolate`) took those 192 pairs' GT RMS (under 1 mm) from 37.0 to 18.5 um, pairs past 0.05 mm 7 -> 3, for
     # +0.09 s a pair on average (the polished ones only).
     polish_reassociate_spacings: float = Field(
-        0.02, gt=0, description="one-way polish: associate again while the points moved more than this (spacings)"
+        0.02, gt=0, description="the polish associates again while the points moved more than this (spacings)"
     )
     polish_extrapolate: float = Field(
-        8.0, ge=0, description="one-way polish: jump ahead along repeated steps, at most this many (0 = off)"
+        8.0, ge=0, description="the polish jumps ahead along repeated same-way steps, at most this many (0 = off)"
     )
     # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
     # midpoint, about 2.5x the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
@@ -923,6 +923,7 @@ def _polish(
         T_pol, T_fwd, T_rev = symmetric_polish(
             source, target, T, point_spacing_mm(np.asarray(source)), spacing, gates_spacings=tuple(gates),
             max_associations=config.polish_max_associations, target_index=index,
+            reassociate_spacings=config.polish_reassociate_spacings, extrapolate=config.polish_extrapolate,
         )  # fmt: skip
         split = metrics.gt_point_rmse_mm(check, T_fwd, T_rev)
         kept_midpoint = bool(split <= config.polish_symmetric_max_split_spacings * spacing)

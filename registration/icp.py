@@ -465,6 +465,8 @@ def symmetric_polish(
     gates_spacings: tuple[float, ...] = (1.5, 0.5),
     max_associations: int = 3,
     target_index: KnnIndex | None = None,
+    reassociate_spacings: float = 0.05,
+    extrapolate: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(midpoint, forward, reverse): the full-resolution point-to-plane minimum of the source on the target's planes,
     that of the target on the source's planes (inverted), and their geodesic midpoint.
@@ -479,14 +481,14 @@ def symmetric_polish(
     against 3.7 s on a 200k pair, with OMP_NUM_THREADS=1 too), Open3D's calls overlapping little.
     """
     T = np.asarray(T_target_source, dtype=np.float64)
+    steps = {"max_associations": max_associations, "reassociate_spacings": reassociate_spacings,
+             "extrapolate": extrapolate}  # fmt: skip
     T_fwd = polish_point_to_plane(
-        source, target, T, target_spacing_mm, gates_spacings=gates_spacings, max_associations=max_associations,
-        target_index=target_index,
-    )  # fmt: skip
+        source, target, T, target_spacing_mm, gates_spacings=gates_spacings, target_index=target_index, **steps
+    )
     T_source_target = polish_point_to_plane(
-        target, source, se3.invert(T), source_spacing_mm, gates_spacings=gates_spacings,
-        max_associations=max_associations,
-    )  # fmt: skip
+        target, source, se3.invert(T), source_spacing_mm, gates_spacings=gates_spacings, **steps
+    )
     T_rev = se3.invert(T_source_target)
     return se3.interpolate(T_fwd, T_rev, 0.5), T_fwd, T_rev
 
