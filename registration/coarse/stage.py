@@ -79,11 +79,11 @@ class CoarseConfig(Config):
     # (0.52 dense against 0.70 fine; the truth 0.89 dense), and its 180 deg flip out-scored it by dense fitness: the
     # flip came back unflagged. At 0.8 the stalled pose is ranked by its fine fitness and flagged (the fine stage takes
     # it from 5 deg); no other coarse pose or flag changed on 160 + 160 uniform-SO(3) pairs (6k, 200k) and 184 table 4.
-    stalled_refine_spacings: float = Field(
-        1.5, ge=0, description="a stalled finalist is refined at this voxel (point spacings) and re-scored; 0 = off"
-    )
     converged_dense_ratio: float = Field(
         0.8, ge=0, le=1, description="dense / fine fitness below which the fine leader is unconverged (fine ranks)"
+    )
+    stalled_refine_spacings: float = Field(
+        1.5, ge=0, description="a stalled finalist is refined at this voxel (point spacings) and re-scored; 0 = off"
     )
     dense_screen_margin: float = Field(
         0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
@@ -324,8 +324,9 @@ def _decide(
     """The chosen hypothesis (at its re-scored pose) and why it is ambiguous, or None.
 
     Finalists (verified fitness near the top) are re-scored at a finer voxel, where small features (holes, bosses,
-    ribs) break the near-symmetries; the highest dense fitness wins, ties to the lower residual. A hypothesis already
-    re-scored (the rescue decides a second time over more hypotheses) keeps its scores.
+    ribs) break the near-symmetries; among the poses the target's sensor allows the highest dense fitness wins, ties
+    to the least ruled out, then the lower residual. A hypothesis already re-scored (the rescue decides a second
+    time over more hypotheses) keeps its scores.
     """
     top = max(h["fitness"] for h in hypotheses)
     finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
@@ -366,7 +367,9 @@ def _decide(
                 T_f, f_fit, f_rmse = fine(T_g)
                 dense = _dense_fitness(p, T_f, gate, config.dense_points)
                 if dense < config.converged_dense_ratio * f_fit and config.stalled_refine_spacings > 0:
-                    T_f, f_fit, f_rmse, dense = _refine_stalled(p, config, fine, T_f, (f_fit, f_rmse, dense), gate)
+                    T_f, f_fit, f_rmse, dense = _refine_stalled(
+                        p, config, fine_voxel, T_f, (f_fit, f_rmse, dense), gate
+                    )
                     timings["stalled_refines"] = timings.get("stalled_refines", 0) + 1
                 done = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f),
                         "dense_fitness": dense}  # fmt: skip
@@ -427,7 +430,7 @@ def _decide(
     return best, ambiguous
 
 
-def _refine_stalled(p: Prepared, config: CoarseConfig, fine: _Verifier, T_f: np.ndarray, scores: tuple, gate: float):
+def _refine_stalled(p: Prepared, config: CoarseConfig, fine_voxel: float, T_f: np.ndarray, scores: tuple, gate: float):
     """A finalist whose short ICP stalled (dense fitness far below its fine fitness), taken on at about a point
     spacing and scored again at the fine voxel; its first scores stand unless that pairs more raw points.
 
@@ -439,14 +442,15 @@ def _refine_stalled(p: Prepared, config: CoarseConfig, fine: _Verifier, T_f: np.
                      voxel=config.stalled_refine_spacings * p.spacing_mm)  # fmt: skip
     T_d, _, _ = deep(T_f)
     # Scored in place (point-to-plane within 2 fine voxels): the fine verifier's wide first level walks it back.
-    T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine.voxel, tight=True)(T_d)
+    T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine_voxel, tight=True)(T_d)
     dense_d = _dense_fitness(p, T_d, gate, config.dense_points)
     return (T_d, fit_d, rmse_d, dense_d) if dense_d > scores[2] else (T_f, *scores)
 
 
 def _group_score(members: list[dict], key: str, score) -> float:
     """A group's `key`: the value one of its members already has, else score() given to all of them."""
-    value = next((h[key] for h in members if key in h), None) if any(key in h for h in members) else score()
+    known = [h[key] for h in members if key in h]
+    value = known[0] if known else score()
     for h in members:
         h[key] = value
     return value
