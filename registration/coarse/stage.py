@@ -198,6 +198,11 @@ def fine_score(
     return _dense_fitness(p, T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
 
 
+def _violation(h: dict) -> float:
+    """A finalist's visibility violation, 0 where the test did not run or does not apply."""
+    return h.get("visibility_violation") or 0.0
+
+
 def _ruled_out(h: dict, config: CoarseConfig) -> bool:
     """The target's sensor says this finalist's pose cannot be (see `registration.visibility`)."""
     violation = h.get("visibility_violation")
@@ -401,15 +406,15 @@ def _decide(
             # ruled out (slid poses, one 4.7 deg off) the least ruled out was also the densest.
             ranked = [h for h in rescored if not _ruled_out(h, config)]
             if not ranked:
-                least = min(h.get("visibility_violation") or 0.0 for h in rescored)
-                ranked = [h for h in rescored if (h.get("visibility_violation") or 0.0) <= least]
+                least = min(_violation(h) for h in rescored)
+                ranked = [h for h in rescored if _violation(h) <= least]
             top_d = max(h["dense_fitness"] for h in ranked)
             # Within 0.01 dense fitness is a tie (a gearbox housing's 180 deg flip: 0.876 against the truth's 0.871).
             tied = [h for h in ranked if h["dense_fitness"] >= top_d - 0.01]
             # Among those, the sensor's word first: a 200k-point pump body's wrong pose (0.924 dense, 0.1 % of it in
             # the target's free space) tied with the truth (0.920, none).
-            least = min(h.get("visibility_violation") or 0.0 for h in tied)
-            tied = [h for h in tied if (h.get("visibility_violation") or 0.0) <= least + config.visibility_tie_margin]
+            least = min(_violation(h) for h in tied)
+            tied = [h for h in tied if _violation(h) <= least + config.visibility_tie_margin]
             best = min(tied, key=lambda h: h["fine_rmse_mm"])
         best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
                 "T_target_source": best["fine_T_target_source"]}  # fmt: skip
@@ -492,17 +497,15 @@ def coarse_align(
 
     if prior_T_target_source is not None:
         add("prior", np.asarray(prior_T_target_source, dtype=np.float64))
+
+    def network(iterations: int, T_init: np.ndarray | None = None) -> np.ndarray:
+        return model.predict(source, target, n_points=config.n_points, iterations=iterations,
+                             sampling=config.sampling, threads=config.torch_threads, T_init=T_init)  # fmt: skip
+
     if config.use_network:
         model = model or load_coarse_model(config.model_path)
         t = time.perf_counter()
-        T_net = model.predict(
-            source,
-            target,
-            n_points=config.n_points,
-            iterations=config.network_iterations,
-            sampling=config.sampling,
-            threads=config.torch_threads,
-        )
+        T_net = network(config.network_iterations)
         timings["network"] = time.perf_counter() - t
         add("network", T_net, model_version=model.version)
     if config.include_identity:
@@ -556,10 +559,7 @@ def coarse_align(
         model = model or load_coarse_model(config.model_path)
         c = source.mean(axis=0)
         for k, R in enumerate(_quarter_turns()[1:], start=1):
-            T_net = model.predict(source, target, n_points=config.n_points, iterations=config.rescue_passes,
-                                  sampling=config.sampling, threads=config.torch_threads,
-                                  T_init=se3.make_T(R, c - R @ c))  # fmt: skip
-            add(f"network@q{k}", T_net, model_version=model.version)
+            add(f"network@q{k}", network(config.rescue_passes, se3.make_T(R, c - R @ c)), model_version=model.version)
         timings["rescue"] = time.perf_counter() - t
         best, ambiguous = _decide(p, hypotheses, config, verify.voxel, target_is_scan, timings)
     converged = best["fitness"] >= config.min_fitness
