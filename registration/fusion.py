@@ -185,8 +185,25 @@ class FusionConfig(Config):
     referee_trigger_mm: float = Field(
         0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
     )
-    # Every source point (1_000_000): 87 -> 90 of the 96 pairs at 3x the referee's cost (0.65 s against 0.22 s).
-    referee_points: int = Field(50_000, ge=1000, description="source points of the referee's point-to-plane minimum")
+    # Every source point (more than a scan has), not a 50k sample: the referee's minimum is the answer where the scan
+    # is noisy (below), and a sample's minimum is that much noisier. Over 320 table 4 pairs at 200k points (five seed
+    # sets, channels cached, the fusion rerun) the 165 refereed ones went from 145 to 161 fused within 1 um of the
+    # better channel with both changes (a 50k sample and adopting: 81 of the first 94 against 83), for +0.6 s a refereed
+    # pair (0.64 -> 1.3 s).
+    referee_points: int = Field(
+        1_000_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
+    )
+    referee_associations: int = Field(
+        2, ge=1, description="nearest-neighbour associations of the referee's minimum where it only picks"
+    )
+    # Where the residual is a fifth of a spacing or more the scan's noise, not the target's sampling, limits every
+    # estimate, and the minimum over every point averages it best: on the 94 refereed pairs of three seed sets the
+    # referee's own minimum was within 1 um of the better channel on 56 of the 61 noisy ones and nearer the truth than
+    # the pick on 52, but on clean scans its sampling bias (2-9 um) lost to a channel on 15 of 33. Residual / spacing
+    # ran 0.02-0.17 on clean pairs, 0.08-0.70 on noisy ones; 0.14-0.25 gave the same picks.
+    referee_adopt_noise_spacings: float = Field(
+        0.2, ge=0, description="residual past this many target spacings: the referee's minimum is the answer (0: off)"
+    )
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
     )
@@ -863,10 +880,14 @@ def _trust_mlp(surface: ResidualSurface, check, blend: np.ndarray, channels: dic
 
 
 def _referee(
-    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent
-):
-    """(T, info): the candidate (the filter's pick, ICP, NDT) nearest to a point-to-plane minimum over a sample of
-    the source, where the channels disagree by more than referee_trigger_mm and the polish will not run."""
+    source, target, T: np.ndarray, channels: dict, surface: ResidualSurface, check, config, disagreement, extent,
+    residual_mm: float = 0.0,
+):  # fmt: skip
+    """(T, info): where the channels disagree by more than referee_trigger_mm and the polish will not run, a
+    point-to-plane minimum over (a sample of) the source against the whole target decides. Where the residual
+    (`residual_mm`, the better channel's score) is past referee_adopt_noise_spacings target spacings, the scan's noise
+    outweighs the target's sampling and that minimum, run to convergence, is the answer; below, it only picks the
+    candidate (the filter's pick, ICP, NDT) nearest to it."""
     polishes = config.polish == "always" or (config.polish == "auto" and disagreement > config.polish_trigger_mm)
     if (
         not config.referee
@@ -879,16 +900,31 @@ def _referee(
     t0 = time.perf_counter()
     index = surface.index if len(surface.points) == len(target) else None
     spacing = point_spacing_mm(np.asarray(target), extent)
+    noise_limit = config.referee_adopt_noise_spacings * surface.spacing_mm
+    adopt = config.referee_adopt_noise_spacings > 0 and residual_mm > noise_limit
     sample = sample_points(source, config.referee_points, config.seed + 1)
-    # One gate, touched normals only: the start is within the disagreement (< 0.05 mm).
+    # An answer must be converged (a slide along a weak direction: the polish's re-association and extrapolation); a
+    # pick needs only the direction, and on a clean manifold the converged 1-spacing minimum slid 2 -> 15 um.
+    converge = (
+        {"max_associations": config.polish_max_associations, "reassociate_spacings": config.polish_reassociate_spacings,
+         "extrapolate": config.polish_extrapolate}
+        if adopt else {"max_associations": config.referee_associations}
+    )  # fmt: skip
+    # One gate: the start is within the disagreement (< 0.05 mm). Normals only for the target points touched where a
+    # sample touches a small part of the target; for a whole 200k scan Open3D's for all were cheaper (0.5 s, not 0.8).
+    normals = "touched" if 2 * len(sample) < len(target) else "all"
     T_ref = polish_point_to_plane(
-        sample, target, T, spacing, gates_spacings=(config.referee_gate_spacings,), max_associations=2,
-        target_index=index, normals="touched",
+        sample, target, T, spacing, gates_spacings=(config.referee_gate_spacings,), target_index=index,
+        normals=normals, **converge,
     )  # fmt: skip
     candidates = {"filter": T, **channels}
     distances = {k: metrics.gt_point_rmse_mm(check, C, T_ref) for k, C in candidates.items()}
-    pick = min(distances, key=distances.get)
-    info = {"ran": True, "picked": pick, "distances_mm": distances, "seconds": 0.0}
+    if adopt:
+        candidates["referee"] = T_ref
+        pick = "referee"
+    else:
+        pick = min(distances, key=distances.get)
+    info = {"ran": True, "picked": pick, "adopted": adopt, "distances_mm": distances, "seconds": 0.0}
     if pick != "filter":
         scores, _ = surface.common_scores(check, {"filter": T, pick: candidates[pick]})
         info["scores_mm"] = scores
@@ -1012,7 +1048,9 @@ def fuse_transforms(
         T, info = epsilon_filter(source, surface, candidates, config, channels=pair, alphas=on_geodesic)
     else:
         T, info = blend, {"picked": "mlp"}
-    T, referee_info = _referee(source, target, T, valid, surface, check, config, disagreement, extent)
+    T, referee_info = _referee(
+        source, target, T, valid, surface, check, config, disagreement, extent, min(ch_scores.values())
+    )
     # A CAD model's sample is exact, so the scan on the model's planes is the unbiased direction and the model on the
     # scan's noisy planes only adds that noise's bias: on four 200k-point scans against their meshes the one-way
     # polish ended 0.0010-0.0020 mm from the truth, the symmetric one 0.0012-0.0035.
@@ -1034,6 +1072,8 @@ def fuse_transforms(
         final_alpha = info["alpha"] if info.get("alpha") is not None else on_geodesic.get(info.get("start"), alpha)
     else:
         final_alpha = on_geodesic.get(picked, alpha)
+    if referee_info.get("picked") == "referee":
+        picked = "the referee's minimum"  # off the ICP-NDT geodesic: final_alpha is that of the pose it started from
     msg = f"mlp alpha={alpha:.3f}, final alpha={final_alpha:.3f}, picked {picked}"
     msg += "".join(f"; {k} left out: {why}" for k, why in ruled_out.items())
     if not converged:

@@ -425,3 +425,26 @@ def test_the_referee_keeps_the_channel_nearest_the_point_to_plane_minimum(views)
     # Channels closer than the trigger, or far enough apart to polish: no referee.
     for disagreement in (0.5 * config.referee_trigger_mm, 2.0 * config.polish_trigger_mm):
         assert _referee(source, target, T, channels, surface, check, config, disagreement, extent)[1] == {"ran": False}
+
+
+def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(5)
+    # sigma 0.2 mm on both views: the residual is ~0.3 of the ~0.8 mm point spacing, past referee_adopt_noise_spacings.
+    noisy_target = target + rng.normal(0.0, 0.2, target.shape)
+    noisy_source = source + rng.normal(0.0, 0.2, source.shape)
+    icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
+    ndt = _stage("ndt", se3.make_T(None, [0.0, 0.012, 0.0]) @ T_gt)
+    better = min(metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for s in (icp, ndt))
+    config = FusionConfig(use_model=False, polish_min_points=1000)
+    fused = fuse_transforms(noisy_source, noisy_target, icp, ndt, config)
+    ref = fused.extra["referee"]
+    assert ref["ran"] and ref["adopted"] and ref["picked"] == "referee" and "referee's minimum" in fused.message
+    assert se3.is_rigid(fused.T_target_source, 1e-9)
+    adopted = metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt)
+    assert adopted < 0.5 * better  # 0.004 mm against the channels' 0.012 and 0.018
+    # Off, the referee can only hand back one of the candidates, no nearer than the better channel.
+    off_config = config.model_copy(update={"referee_adopt_noise_spacings": 0.0})
+    off = fuse_transforms(noisy_source, noisy_target, icp, ndt, off_config)
+    assert not off.extra["referee"]["adopted"]
+    assert metrics.gt_point_rmse_mm(source, off.T_target_source, T_gt) > adopted
