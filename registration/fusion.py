@@ -60,6 +60,9 @@ FEATURE_NAMES = (
 # The accuracy setting (`medpnet register --accuracy`; `bench medpnet` measures it beside the default): the symmetric
 # polish on every dense pair, about half the default's GT error for ~2 s more a 200k pair.
 ACCURACY_SETTING = {"polish_trigger_mm": 0.0, "polish_symmetric": True}
+# The referee at its accuracy end (FusionConfig.referee_points): every source point, its own minimum the answer on
+# noisy scans; +0.6 s a refereed 200k pair (`bench/results/medpnet-referee-adopt.json` is the bench run with it).
+ADOPTING_REFEREE = {"referee_points": 1_000_000, "referee_adopt_noise_spacings": 0.2}
 
 
 class FusionConfig(Config):
@@ -185,13 +188,16 @@ class FusionConfig(Config):
     referee_trigger_mm: float = Field(
         0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
     )
-    # Every source point (more than a scan has), not a 50k sample: the referee's minimum is the answer where the scan
-    # is noisy (below), and a sample's minimum is that much noisier. Over 320 table 4 pairs at 200k points (five seed
-    # sets, channels cached, the fusion rerun) the 165 refereed ones went from 145 to 161 fused within 1 um of the
-    # better channel with both changes (a 50k sample and adopting: 81 of the first 94 against 83), for +0.6 s a refereed
-    # pair (0.64 -> 1.3 s).
+    # The referee's two ends (ADOPTING_REFEREE, above, sets the accuracy end): a 50k-point sample that only picks, the
+    # default, or every source point with its own minimum adopted where the scan is noisy. Over 320 table 4 pairs at
+    # 200k points (five seed sets, channels cached, the fusion rerun; two sets new and held out while choosing) the
+    # 165 refereed pairs fused within 1 um of the better channel on 145 at the default and 161 at the accuracy end,
+    # all 320 on 283 against 299 (0.884 -> 0.934), noisy GT RMSE on `bench medpnet` 0.0067 -> 0.0059 mm; but every
+    # point costs ~0.6 s a refereed pair (0.64 -> 1.3 s of fusion, Open3D's normals of the whole target most of it)
+    # and took the bench's end to end from 0.61x the peer's time to 0.78x (1.90 and 2.17 s in two runs of a slow
+    # hour, against the 2 s budget), so it is not the default. A 50k sample that adopts: 81 of 94 against 83 without.
     referee_points: int = Field(
-        1_000_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
+        50_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
     )
     referee_associations: int = Field(
         2, ge=1, description="nearest-neighbour associations of the referee's minimum where it only picks"
@@ -202,7 +208,7 @@ class FusionConfig(Config):
     # the pick on 52, but on clean scans its sampling bias (2-9 um) lost to a channel on 15 of 33. Residual / spacing
     # ran 0.02-0.17 on clean pairs, 0.08-0.70 on noisy ones; 0.14-0.25 gave the same picks.
     referee_adopt_noise_spacings: float = Field(
-        0.2, ge=0, description="residual past this many target spacings: the referee's minimum is the answer (0: off)"
+        0.0, ge=0, description="residual past this many target spacings: the referee's minimum is the answer (0: off)"
     )
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from registration import metrics, se3
 from registration.fusion import (
+    ADOPTING_REFEREE,
     DEFAULT_MODEL,
     FusionConfig,
     FusionTriple,
@@ -436,14 +437,14 @@ def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
     icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
     ndt = _stage("ndt", se3.make_T(None, [0.0, 0.012, 0.0]) @ T_gt)
     better = min(metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for s in (icp, ndt))
-    config = FusionConfig(use_model=False, polish_min_points=1000)
+    config = FusionConfig(use_model=False, polish_min_points=1000, **ADOPTING_REFEREE)
     fused = fuse_transforms(noisy_source, noisy_target, icp, ndt, config)
     ref = fused.extra["referee"]
     assert ref["ran"] and ref["adopted"] and ref["picked"] == "referee" and "referee's minimum" in fused.message
     assert se3.is_rigid(fused.T_target_source, 1e-9)
     adopted = metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt)
     assert adopted < 0.5 * better  # 0.004 mm against the channels' 0.012 and 0.018
-    # Off, the referee can only hand back one of the candidates, no nearer than the better channel.
+    # Off (the default), the referee can only hand back one of the candidates, no nearer than the better channel.
     off_config = config.model_copy(update={"referee_adopt_noise_spacings": 0.0})
     off = fuse_transforms(noisy_source, noisy_target, icp, ndt, off_config)
     assert not off.extra["referee"]["adopted"]
