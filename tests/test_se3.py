@@ -36,7 +36,9 @@ def test_exp_log_round_trip(omega, v):
     xi = np.concatenate([omega, v])
     T = se3.exp_se3(xi)
     assert se3.is_rigid(T)
-    assert np.allclose(se3.log_se3(T), xi, atol=1e-6)
+    # Relative to the twist's size: within 1e-3 rad of pi the log's translation loses ~1/(pi - theta) of double
+    # precision (hypothesis found 1.3e-6 mm off at 1000 mm, 1.3e-9 relative).
+    assert np.linalg.norm(se3.log_se3(T) - xi) <= 1e-8 * (1.0 + np.linalg.norm(xi))
 
 
 def test_log_near_pi_and_zero():
