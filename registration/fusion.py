@@ -231,6 +231,16 @@ class FusionConfig(Config):
     mlp_trust_tolerance: float = Field(
         1e-3, ge=0, description="... unless its residual is worse than the better channel's by more than this fraction"
     )
+    # Two channels that end far apart and fit the target alike are two poses the fit cannot tell apart (a near-symmetric
+    # part): the pick stands, and the pair is marked for a person's look. Over 320 table 4 pairs at 200k points, of the
+    # 36 whose channels ended over 1 mm apart, one fitted within 1 % (0.3 %: a noisy pump body, ICP 139 mm off, the
+    # fusion took it); the next were 1.9 % (picked right) and 4 %.
+    split_review_mm: float = Field(
+        1.0, ge=0, description="channels further apart than this (largest point motion, mm) that fit alike: review"
+    )
+    split_review_fraction: float = Field(
+        0.01, ge=0, description="... 'alike': residuals within this fraction of each other (0: never review)"
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the MLP
@@ -871,6 +881,19 @@ def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_c
     return gates
 
 
+def _split_review(scores: dict[str, float], disagreement: float, config: FusionConfig) -> str | None:
+    """Why a person should look, where the channels end more than split_review_mm apart and their residuals differ by
+    under split_review_fraction: no residual can rank two such poses."""
+    low, high = min(scores.values()), max(scores.values())
+    if disagreement <= config.split_review_mm or not low > 0 or high > low * (1.0 + config.split_review_fraction):
+        return None
+    return (
+        f"ICP and NDT ended {disagreement:.1f} mm apart (largest point motion) with residuals within "
+        f"{100 * (high / low - 1):.2f} % ({scores['icp']:.4f} / {scores['ndt']:.4f} mm): the fit cannot tell the two "
+        "poses apart (a near-symmetric part?)"
+    )
+
+
 def _trust_mlp(surface: ResidualSurface, check, blend: np.ndarray, channels: dict, config, disagreement: float):
     """The filter's info for keeping the MLP's blend as it is, or None where the filter should rank: the channels
     are further apart than mlp_trust_below_mm, or the blend's residual is worse than the better channel's by more than
@@ -1047,6 +1070,7 @@ def fuse_transforms(
     # channel left: nothing to disagree with); the target's extent also gives the referee and polish their spacing.
     extent = robust_extent_mm(np.asarray(target))
     disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
+    split_review = _split_review(ch_scores, disagreement, config) if len(valid) == 2 else None
     trusted = _trust_mlp(surface, check, blend, valid, config, disagreement) if pair is not None else None
     if trusted is not None:
         T, info = blend, trusted
@@ -1107,5 +1131,6 @@ def fuse_transforms(
             "referee": referee_info,
             "polish": polish_info,
             "ruled_out": dict(ruled_out),
+            **({"channels_review": split_review} if split_review else {}),
         },
     )

@@ -66,11 +66,13 @@ class RegistrationResult:
     @property
     def review(self) -> str | None:
         """Why a person should look at this registered pair, or None: the coarse pose was not unique (a
-        near-symmetric part without a prior), or the target's sensor rules the final pose out."""
+        near-symmetric part without a prior), the target's sensor rules the final pose out, or the two channels ended
+        far apart with fits no residual can rank."""
         coarse, fused = self.stages.get("coarse"), self.stages.get("fused")
         reasons = [
             f"coarse pose ambiguous: {coarse.extra['ambiguous']}" if coarse and coarse.extra.get("ambiguous") else None,
             f"visibility: {fused.extra['review']}" if fused and fused.extra.get("review") else None,
+            f"fusion: {fused.extra['channels_review']}" if fused and fused.extra.get("channels_review") else None,
         ]
         return "; ".join(r for r in reasons if r) or None
 

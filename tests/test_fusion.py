@@ -29,7 +29,7 @@ from registration.fusion import (
 )
 from registration.icp import polish_point_to_plane, symmetric_polish
 from registration.preprocess import estimate_normals, knn_index, normals_at, point_spacing_mm, robust_extent_mm
-from registration.results import StageResult
+from registration.results import RegistrationResult, StageResult
 
 
 @pytest.fixture(scope="module")
@@ -449,3 +449,36 @@ def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
     off = fuse_transforms(noisy_source, noisy_target, icp, ndt, off_config)
     assert not off.extra["referee"]["adopted"]
     assert metrics.gt_point_rmse_mm(source, off.T_target_source, T_gt) > adopted
+
+
+def test_channels_far_apart_that_fit_alike_are_marked_for_review(views):
+    # A plain box is the same after a half turn about its axis: ICP at the truth, NDT turned, both fit the target.
+    box = o3d.geometry.TriangleMesh.create_box(200.0, 120.0, 60.0)
+    o3d.utility.random.seed(11)
+    target = np.asarray(box.sample_points_uniformly(30000).points)
+    o3d.utility.random.seed(12)
+    part = np.asarray(box.sample_points_uniformly(30000).points)
+    T_gt = se3.make_T(se3.rot_z(20.0), [10.0, -5.0, 2.0])
+    source = se3.apply(se3.invert(T_gt), part)
+    centre = se3.apply(se3.invert(T_gt), np.array([[100.0, 60.0, 30.0]]))[0]
+    half_turn = se3.make_T(t=centre) @ se3.make_T(se3.rot_z(180.0)) @ se3.make_T(t=-centre)
+    icp, ndt = _stage("icp", T_gt), _stage("ndt", T_gt @ half_turn)
+    # Two samplings of the box score 2-3 % apart at either pose (their edges differ); a scan's noise evens that out
+    # (the noisy pump body of the table 4 pairs: 0.3 %), so this test allows 5 %.
+    config = FusionConfig(use_model=False, split_review_fraction=0.05)
+    fused = fuse_transforms(source, target, icp, ndt, config)
+    scores = fused.extra["channel_scores_mm"]
+    assert max(scores.values()) < 1.05 * min(scores.values())
+    why = fused.extra["channels_review"]
+    assert "mm apart" in why and "cannot tell" in why
+    result = RegistrationResult(fused.T_target_source, fused.fitness, fused.rmse_mm, 0.1, {"fused": fused})
+    assert result.review.startswith("fusion: ICP and NDT ended") and result.to_json()["review"] == result.review
+    # The part with its boss is not symmetric: the turned pose fits far worse, nothing to review.
+    source, target, T_gt = views
+    centre = source.mean(axis=0)
+    half_turn = se3.make_T(t=centre) @ se3.make_T(se3.rot_z(180.0)) @ se3.make_T(t=-centre)
+    fused = fuse_transforms(source, target, _stage("icp", T_gt), _stage("ndt", T_gt @ half_turn), config)
+    assert "channels_review" not in fused.extra
+    scores = fused.extra["channel_scores_mm"]
+    assert scores["ndt"] > 2.0 * scores["icp"]
+    assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.01
