@@ -205,8 +205,7 @@ def _violation(h: dict) -> float:
 
 def _ruled_out(h: dict, config: CoarseConfig) -> bool:
     """The target's sensor says this finalist's pose cannot be (see `registration.visibility`)."""
-    violation = h.get("visibility_violation")
-    return violation is not None and violation > config.visibility.max_violation
+    return _violation(h) > config.visibility.max_violation
 
 
 def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str | None:
