@@ -121,9 +121,13 @@ class FusionConfig(Config):
     polish_trigger_mm: float = Field(
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )
-    # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
-    # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm).
-    polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
+    # Without the robust last pass the sparse scans' minimum sat off the truth (a 10k-point cover: 0.075 -> 0.104 mm
+    # polished), so this was 50k. With it, on 48 table 4 pairs at 20k points (seeds 40,000+, the same channels fused
+    # both ways): clean, fused within 1 um of the better channel 13 -> 20 of 24, median GT error 6.1 -> 2.1 um (rms
+    # of the pairs under 0.5 mm 78 -> 10 um; 15 better, 3 worse); noisy 13 of 24 either way, median 18 -> 11 um,
+    # rms 107 -> 65 um (12 better, 6 worse). +0.09 s a fusion. Dense scans: the edges hold it (a 200k-point cover:
+    # 0.68 -> 0.017 mm).
+    polish_min_points: int = Field(15_000, ge=0, description="auto polishes only targets of at least this many points")
     # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
     # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
     polish_min_fitness: float = Field(
@@ -151,6 +155,21 @@ class FusionConfig(Config):
     )
     polish_extrapolate: float = Field(
         8.0, ge=0, description="the polish jumps ahead along repeated same-way steps, at most this many (0 = off)"
+    )
+    # The polish's and the referee's minimum ends with a robust pass (registration.icp.polish_point_to_plane): pairs
+    # across an edge pull it along weakly held directions. Re-fusing the cached channels of 320 table 4 pairs at 200k
+    # points (five seed sets of 64): fused within 1 um of the better channel 283 -> 292; clean pairs 147 -> 154 of
+    # 160 (28 better, none worse; median GT error 1.17 -> 0.75 um), noisy 136 -> 138 (12 better, 10 worse by up to
+    # 16 um; median 4.11 -> 3.97 um); +0.1 s a fusion. A Tukey kernel from the first gate instead lost 21 pairs: from
+    # a start mm off it drops the pairs that would bring it in. Without the noise limit the noisy pairs went 16 / 16.
+    polish_robust_sigmas: float = Field(
+        3.0, ge=0, description="the polish's last pass: Tukey scale in robust sigmas of the residuals (0 = no pass)"
+    )
+    polish_robust_floor_gates: float = Field(
+        0.1, ge=0, description="that Tukey scale is at least this x the gate (noise-free planes have a zero median)"
+    )
+    polish_robust_max_noise_spacings: float = Field(
+        0.2, gt=0, description="no robust pass where the residuals' robust sigma is past this many target spacings"
     )
     # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
     # midpoint, about 2.5x the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.
@@ -944,7 +963,7 @@ def _referee(
     normals = "touched" if 2 * len(sample) < len(target) else "all"
     T_ref = polish_point_to_plane(
         sample, target, T, spacing, gates_spacings=(config.referee_gate_spacings,), target_index=index,
-        normals=normals, **converge,
+        normals=normals, **_robust(config), **converge,
     )  # fmt: skip
     candidates = {"filter": T, **channels}
     distances = {k: metrics.gt_point_rmse_mm(check, C, T_ref) for k, C in candidates.items()}
@@ -961,6 +980,12 @@ def _referee(
             info["picked"] = pick = "filter"  # the guard: a referee gone wrong fits worse by far more
     info["seconds"] = time.perf_counter() - t0
     return candidates[pick], info
+
+
+def _robust(config: FusionConfig) -> dict:
+    """The polish's robust last pass, as polish_point_to_plane takes it."""
+    return {"robust_sigmas": config.polish_robust_sigmas, "robust_floor_gates": config.polish_robust_floor_gates,
+            "robust_max_noise_spacings": config.polish_robust_max_noise_spacings}  # fmt: skip
 
 
 def _polish(
@@ -989,6 +1014,7 @@ def _polish(
             source, target, T, point_spacing_mm(np.asarray(source)), spacing, gates_spacings=tuple(gates),
             max_associations=config.polish_max_associations, target_index=index,
             reassociate_spacings=config.polish_reassociate_spacings, extrapolate=config.polish_extrapolate,
+            **_robust(config),
         )  # fmt: skip
         split = metrics.gt_point_rmse_mm(check, T_fwd, T_rev)
         kept_midpoint = bool(split <= config.polish_symmetric_max_split_spacings * spacing)
@@ -1001,7 +1027,7 @@ def _polish(
         T_pol = polish_point_to_plane(
             source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
             reassociate_spacings=config.polish_reassociate_spacings, extrapolate=config.polish_extrapolate,
-            target_index=index,
+            target_index=index, **_robust(config),
         )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.

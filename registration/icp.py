@@ -78,6 +78,21 @@ class ICPConfig(Config):
         "numpy", description="the final level's GICP: numpy (closed-form plane whitening) or Open3D's"
     )
     kernel: Literal["tukey", "huber", "none"] = "tukey"
+    # An overlap that is mostly one face holds only some of the six degrees of freedom: there the point-to-plane
+    # normal equations are near singular, and an undamped step moves along the free directions by whatever the wrong
+    # pairings of a coarse gate push (a gearbox housing's view pair, started at the exact truth: 7-14 deg in one
+    # Open3D step, 130-160 deg in 30; smallest relative eigenvalues 2e-6 to 1e-4, against >= 4e-3 at the truth of
+    # every one of 40 table 4 pairs and >= 6e-4 for a pump body's bore, whose weak turn the plain step gets right).
+    # Below the ratio the level adds a point-to-point term of weight `degenerate_point_weight`, which holds the free
+    # directions by the points' own positions (GICP's plane covariances do the same with 1e-3). On that pair, over
+    # four voxel grids 3-6 % apart, it ended 0.03-0.10 deg from the truth; freezing those directions instead (Zhang,
+    # Kaess and Singh 2016) ended up to 2.2 deg off at this ratio and held a pump body's p2p error at 1e-3.
+    degenerate_eigen_ratio: float = Field(
+        1e-4, ge=0, lt=1, description="point-to-plane levels: below this smallest / largest eigenvalue, regularise"
+    )
+    degenerate_point_weight: float = Field(
+        0.1, gt=0, description="the point-to-point term's weight there, against 1 for the point-to-plane term"
+    )
     kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
     normals_max_nn: int = Field(12, ge=5)
     max_iterations: int = Field(30, ge=1, description="per level")
@@ -159,7 +174,7 @@ class _PlaneGICP:
 
     def __init__(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_dist: float):
         self.p = np.asarray(source.points, dtype=np.float64)
-        self.n_s = np.asarray(source.normals, dtype=np.float64)
+        self.n_s = np.asarray(source.normals, dtype=np.float64)  # empty for point-to-plane: unused there
         self.y = np.asarray(target.points, dtype=np.float64)
         self.n_t = np.asarray(target.normals, dtype=np.float64)
         self.max_dist = max_dist
@@ -217,6 +232,70 @@ class _PlaneGICP:
             JTr = Jf.T @ (wf * rf)
             x = np.linalg.solve(JTJ + 1e-12 * np.eye(6), -JTr)
             T = _vector6_to_T(x) @ T
+        return self._evaluate(T)
+
+
+def _robust_weights(name: str, r: np.ndarray, k: float) -> np.ndarray:
+    """Open3D's kernels' IRLS weights: TukeyLoss, HuberLoss, L2Loss."""
+    e = np.abs(r) / k
+    if name == "tukey":
+        return np.where(e <= 1.0, (1.0 - e**2) ** 2, 0.0)
+    if name == "huber":
+        return np.where(e <= 1.0, 1.0, 1.0 / np.maximum(e, 1e-30))
+    return np.ones_like(r)
+
+
+class _DegenerateAwarePlaneICP(_PlaneGICP):
+    """Point-to-plane ICP for an overlap that leaves directions free: `degenerate(T)` tests the normal equations, `run`
+    adds a point-to-point term of weight `point_weight` that holds what the planes do not.
+
+    Linearised about the correspondences' centroid with rotation in mm at the half extent (columns comparable, so one
+    eigenvalue ratio means the same on any part). Open3D's estimation solves the plain 6 x 6 system; the loop switches
+    a level to this one only when `degenerate` finds it rank deficient, so a well-held pair runs Open3D's iterations.
+    """
+
+    def __init__(self, source, target, max_dist: float, kernel: str, half_extent_mm: float, ratio: float,
+                 point_weight: float):  # fmt: skip
+        super().__init__(source, target, max_dist)
+        self.kernel, self.L, self.ratio, self.point_weight = kernel, half_extent_mm, ratio, point_weight
+
+    def _system(self, T: np.ndarray, kernel_k: float, point_weight: float):
+        q, ok, idx = self._match(T)
+        if ok.sum() < 6:
+            return None
+        q, y, n = q[ok], self.y[idx[ok]], self.n_t[idx[ok]]
+        c = y.mean(axis=0)
+        r = np.einsum("ij,ij->i", q - y, n)
+        J = np.hstack([np.cross(q - c, n) / self.L, n])
+        w = _robust_weights(self.kernel, r, kernel_k)
+        H, g = J.T @ (J * w[:, None]), J.T @ (w * r)
+        if point_weight > 0:
+            e = q - y  # d(q)/d(rotation, translation) = [-hat(q - c) / L, I]
+            Jp = np.zeros((len(q), 3, 6))
+            Jp[:, :, :3] = -se3.hat(q - c) / self.L
+            Jp[:, :, 3:] = np.eye(3)
+            wp = point_weight * w
+            H = H + np.einsum("n,nia,nib->ab", wp, Jp, Jp)
+            g = g + np.einsum("n,nia,ni->a", wp, Jp, e)
+        return H, g, c
+
+    def degenerate(self, T: np.ndarray, kernel_k: float) -> bool:
+        system = self._system(T, kernel_k, 0.0)
+        if system is None:
+            return False
+        ev = np.linalg.eigvalsh(system[0])
+        return bool(ev[0] < self.ratio * ev[-1])
+
+    def run(self, T: np.ndarray, iterations: int, kernel_k: float) -> _Result:
+        T = np.asarray(T, dtype=np.float64).copy()
+        for _ in range(iterations):
+            system = self._system(T, kernel_k, self.point_weight)
+            if system is None:
+                break
+            H, g, c = system
+            x = -np.linalg.solve(H, g)
+            xi = np.concatenate([x[:3] / self.L, x[3:]])
+            T = se3.compose(se3.make_T(t=c), se3.exp_se3(xi), se3.make_T(t=-c), T)
         return self._evaluate(T)
 
 
@@ -297,9 +376,19 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
             criteria = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0, max_iteration=config.chunk)
             numpy_gicp = gicp and raw_final and config.final_gicp_backend == "numpy" and config.kernel == "tukey"
             plane_gicp = _PlaneGICP(src, tgt, max_dist) if numpy_gicp else None
-            n_iter, level_converged = 0, False
+            # Not at GICP levels: their plane covariances carry a point-to-point part of their own.
+            watch = None
+            if not point_to_point and not gicp and config.degenerate_eigen_ratio > 0:
+                ratio, weight = config.degenerate_eigen_ratio, config.degenerate_point_weight
+                watch = _DegenerateAwarePlaneICP(src, tgt, max_dist, config.kernel, p.extent_mm / 2, ratio, weight)
+            n_iter, level_converged, degenerate = 0, False, False
             while n_iter < config.max_iterations:
-                if plane_gicp is not None:
+                # Checked before each chunk: a far start may reach the rank-deficient stretch only on the way in.
+                if watch is not None and not degenerate and watch.degenerate(T, scale):
+                    degenerate = True
+                if degenerate:
+                    result = watch.run(T, config.chunk, scale)
+                elif plane_gicp is not None:
                     result = plane_gicp.run(T, config.chunk, scale)
                 else:
                     result = fn(src, tgt, max_dist, T, estimation, criteria)
@@ -325,6 +414,7 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                     "fitness": float(result.fitness),
                     "rmse_mm": float(result.inlier_rmse),
                     "converged": level_converged,
+                    "degenerate": degenerate,
                     "seconds": time.perf_counter() - t_level,
                 }
             )
@@ -384,6 +474,9 @@ def polish_point_to_plane(
     target_normals: np.ndarray | None = None,
     normals: Literal["all", "touched"] = "all",
     extrapolate: float = 0.0,
+    robust_sigmas: float = 0.0,
+    robust_floor_gates: float = 0.0,
+    robust_max_noise_spacings: float = float("inf"),
 ) -> np.ndarray:
     """Full-resolution point-to-plane ICP from an already close pose: every point, 20-neighbour normals, gates of a
     point spacing or so. Where the pyramid's subsets let a flat part creep in-plane (a noisy 550 x 660 mm cover ended
@@ -404,6 +497,15 @@ def polish_point_to_plane(
     `extrapolate` > 0: where two successive associations step the same way (a slide along a weakly held direction,
     which each association shortens only by a fraction), jump ahead to where that geometric series ends, at most this
     many steps; the next association checks the jump.
+    `robust_sigmas` > 0: after the gates, one more pass at the last gate with Tukey weights of scale `robust_sigmas` x
+    the residuals' robust sigma (1.4826 x median |r|), at least `robust_floor_gates` x that gate. Pairs across an edge
+    or past the other view's boundary take a normal of another face, and their pull moves the minimum along whatever
+    the overlap holds weakly: on a gearbox housing's noise-free views the plain polish, started at the truth, ended
+    0.72 mm off and the robust pass at 0.000. Only after the plain gates: from a start 1-2 mm off the kernel rejects
+    the very pairs that would bring it in (a clean cover, 1.7 mm off, stayed 0.6 mm off where the plain gates reach
+    0.1). Not where the residuals' robust sigma at the last association is past `robust_max_noise_spacings` target
+    spacings: on noisy scans the kernel cost accuracy (sigma 0.2 mm on a box: 0.0040 -> 0.0111 mm at 3 sigmas, 0.0065
+    at 6).
     """
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
@@ -421,7 +523,13 @@ def polish_point_to_plane(
     T = np.asarray(T_target_source, dtype=np.float64).copy()
     c = target.mean(axis=0)
     C, C_inv = se3.make_T(t=c), se3.make_T(t=-c)
-    for gate in gates_spacings:
+    passes = [(g, 0.0) for g in gates_spacings]
+    if robust_sigmas > 0:
+        passes.append((gates_spacings[-1], robust_sigmas))
+    noise_mm = 0.0  # the residuals' robust sigma at the last association
+    for gate, robust in passes:
+        if robust > 0 and noise_mm > robust_max_noise_spacings * spacing_mm:
+            break
         previous = None
         for _ in range(max_associations):
             q = se3.apply(T, source)
@@ -439,7 +547,10 @@ def polish_point_to_plane(
             if keep.sum() < 6:
                 return T
             p, y, n = source[keep], target[idx[keep]], n_idx[keep]
-            T_new = _point_to_plane_fixed(p, y, n, T, gauss_newton_steps)
+            noise_mm = 1.4826 * float(np.median(np.abs(np.einsum("ij,ij->i", q[keep] - y, n))))
+            T_new = _point_to_plane_fixed(
+                p, y, n, T, gauss_newton_steps, robust, robust_floor_gates * gate * spacing_mm
+            )
             moved = float(np.sqrt(np.mean(np.sum((se3.apply(T_new, p) - q[keep]) ** 2, axis=1))))
             step = se3.log_se3(C_inv @ T_new @ se3.invert(T) @ C)  # the step as a twist about the target's centroid
             T = T_new
@@ -467,6 +578,9 @@ def symmetric_polish(
     target_index: KnnIndex | None = None,
     reassociate_spacings: float = 0.05,
     extrapolate: float = 0.0,
+    robust_sigmas: float = 0.0,
+    robust_floor_gates: float = 0.0,
+    robust_max_noise_spacings: float = float("inf"),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(midpoint, forward, reverse): the full-resolution point-to-plane minimum of the source on the target's planes,
     that of the target on the source's planes (inverted), and their geodesic midpoint.
@@ -482,7 +596,8 @@ def symmetric_polish(
     """
     T = np.asarray(T_target_source, dtype=np.float64)
     steps = {"max_associations": max_associations, "reassociate_spacings": reassociate_spacings,
-             "extrapolate": extrapolate}  # fmt: skip
+             "extrapolate": extrapolate, "robust_sigmas": robust_sigmas, "robust_floor_gates": robust_floor_gates,
+             "robust_max_noise_spacings": robust_max_noise_spacings}  # fmt: skip
     T_fwd = polish_point_to_plane(
         source, target, T, target_spacing_mm, gates_spacings=gates_spacings, target_index=target_index, **steps
     )
@@ -493,7 +608,15 @@ def symmetric_polish(
     return se3.interpolate(T_fwd, T_rev, 0.5), T_fwd, T_rev
 
 
-def _point_to_plane_fixed(p: np.ndarray, y: np.ndarray, n: np.ndarray, T: np.ndarray, steps: int) -> np.ndarray:
+def _point_to_plane_fixed(
+    p: np.ndarray,
+    y: np.ndarray,
+    n: np.ndarray,
+    T: np.ndarray,
+    steps: int,
+    robust_sigmas: float = 0.0,
+    robust_floor_mm: float = 0.0,
+) -> np.ndarray:
     """Gauss-Newton on fixed correspondences p -> (y, n): min sum (n . (T p - y))^2, linearized about their centroid
     (rotation about the centroid decouples it from translation: a well-conditioned 6x6 system)."""
     c = y.mean(axis=0)
@@ -502,7 +625,14 @@ def _point_to_plane_fixed(p: np.ndarray, y: np.ndarray, n: np.ndarray, T: np.nda
         q = se3.apply(T, p) - c
         r = np.einsum("ij,ij->i", q - (y - c), n)
         J = np.hstack([np.cross(q, n), n])
-        xi = -np.linalg.solve(J.T @ J + 1e-12 * np.eye(6), J.T @ r)
+        if robust_sigmas > 0:
+            k = max(robust_sigmas * 1.4826 * float(np.median(np.abs(r))), robust_floor_mm, 1e-6)
+            w = np.where(np.abs(r) <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
+            if np.count_nonzero(w) < 6:
+                break
+        else:
+            w = np.ones_like(r)
+        xi = -np.linalg.solve(J.T @ (J * w[:, None]) + 1e-12 * np.eye(6), J.T @ (w * r))
         T = se3.compose(C, se3.exp_se3(xi), C_inv, T)
         if np.linalg.norm(xi[:3]) < 1e-9 and np.linalg.norm(xi[3:]) < 1e-7:
             break

@@ -248,7 +248,10 @@ def test_symmetric_polish_is_the_midpoint_of_both_directions_and_pulls_a_slid_po
     np.testing.assert_allclose(T_mid, se3.interpolate(T_fwd, T_rev, 0.5), atol=1e-12)
     # The forward half is the one-way polish itself.
     np.testing.assert_allclose(T_fwd, polish_point_to_plane(source, target, T0, point_spacing_mm(target)), atol=1e-9)
-    config = FusionConfig(use_model=False, polish="always", polish_symmetric=True, polish_min_points=1000)
+    # Without the robust last pass, as T_fwd above was polished (with it both directions end on the same pose here).
+    config = FusionConfig(
+        use_model=False, polish="always", polish_symmetric=True, polish_min_points=1000, polish_robust_sigmas=0.0
+    )
     fused = fuse_transforms(source, target, _stage("icp", T0), _stage("ndt", T0), config)
     assert fused.extra["polish"]["kept"] and fused.extra["polish"]["symmetric"]["kept_midpoint"]
     assert metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt) < 0.02

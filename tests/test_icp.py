@@ -125,3 +125,69 @@ def test_the_polish_extrapolates_a_slide_along_a_weakly_held_axis():
     jumped = polish_point_to_plane(p.source, p.target, start, spacing, reassociate_spacings=0.02, max_associations=4,
                                    extrapolate=8.0)  # fmt: skip
     assert gt_um(jumped) < 40.0 and gt_um(plain) > 2.0 * gt_um(jumped)
+
+
+def _gearbox_pair_on_one_face():
+    """`make demo`'s production day 2026-12-14 (seed 0), gearbox housing SYN39964-00000, views 2 -> 1 at 20k points:
+    an overlap that is mostly one face, so point-to-plane holds only four of the six degrees of freedom there.
+    Returns (source, target, T_target_source truth, the robot's T_target_source)."""
+    from registration.synthetic.config import ScannerConfig, SynthConfig
+    from registration.synthetic.dataset import synth_part
+
+    cfg = SynthConfig(parts=3, views=3, seed=39_964, scanner=ScannerConfig(n_points=20_000, noise_mm=0.05))
+    sp = synth_part(cfg, 0)
+    target, source = sp.views[1], sp.views[2]
+
+    def robot(v):
+        return v.T_world_tcp @ sp.T_tcp_sensor
+
+    prior = se3.invert(robot(target)) @ robot(source)
+    return source.view.points, target.view.points, sp.pairs[1].T_target_source, prior
+
+
+def test_a_point_to_plane_level_leaves_what_the_overlap_does_not_hold_where_it_starts():
+    # Started at the exact truth, the coarse stage's tight verification (point-to-plane at 3.2 and 1.6 mm, gates of
+    # two voxels) turned this pair 45 deg and lost every correspondence: the wrong pairings of a coarse gate push
+    # along the two directions the face leaves free (relative eigenvalues ~1e-5), and an undamped step follows.
+    from registration.icp import align_prepared
+    from registration.preprocess import prepare
+
+    source, target, truth, _ = _gearbox_pair_on_one_face()
+    prepared = prepare(source, target, truth)
+    cfg = ICPConfig(method="point_to_plane", final_method="same", coarse_point_to_point=0, voxels_mm=[3.2, 1.6],
+                    final_level=False, coarse_correspondence_factor=2.0, correspondence_factor=2.0)  # fmt: skip
+    held = align_prepared(prepared, cfg)
+    free = align_prepared(prepared, cfg.model_copy(update={"degenerate_eigen_ratio": 0.0}))
+    assert any(level["degenerate"] for level in held.extra["levels"])
+    assert held.fitness > 0.75 and metrics.rotation_error_deg(held.T_target_source, truth) < 0.5
+    # Without it the same levels walk off: the mechanism, not a lucky start.
+    assert free.fitness < 0.5 or metrics.rotation_error_deg(free.T_target_source, truth) > 5.0
+    # A well-held pair never switches: Open3D's iterations run unchanged.
+    p = _pair("manifold")
+    r = multiscale_icp(p.source, p.target, np.eye(4))
+    assert not any(level["degenerate"] for level in r.extra["levels"])
+
+
+def test_the_polish_robust_pass_removes_the_pull_of_pairs_across_edges():
+    # A noise-free manifold (table 4 protocol, seed 14,012, 50k points a view): every point lies on its facet, so the
+    # truth is the exact minimum of a polish that pairs only like with like. Started at the truth, the plain gates
+    # pair points past the other view's edges with normals of another face and slide ~40 um; the robust pass after
+    # them drops those pairs and comes back to ~3 um.
+    from registration.preprocess import prepare
+
+    p = make_pair(14_012, n_points=50_000, noise_mm=0.0, rotation="per_axis", max_rotation_deg=60.0,
+                  translation="uniform", max_translation_mm=150.0)  # fmt: skip
+    spacing = prepare(p.source, p.target, None).spacing_mm
+    robust = {"robust_sigmas": 3.0, "robust_floor_gates": 0.1}
+
+    def gt_um(T):
+        return 1000.0 * metrics.gt_point_rmse_mm(p.clean_source, T, p.T_target_source)
+
+    plain = polish_point_to_plane(p.source, p.target, p.T_target_source, spacing)
+    passed = polish_point_to_plane(p.source, p.target, p.T_target_source, spacing, **robust)
+    assert gt_um(plain) > 20.0 and gt_um(passed) < 5.0
+    # Past its noise limit the pass does not run: the plain gates' pose comes back unchanged.
+    skipped = polish_point_to_plane(
+        p.source, p.target, p.T_target_source, spacing, robust_max_noise_spacings=0.0, **robust
+    )
+    np.testing.assert_array_equal(skipped, plain)
