@@ -123,10 +123,9 @@ class FusionConfig(Config):
     )
     # Without the robust last pass the sparse scans' minimum sat off the truth (a 10k-point cover: 0.075 -> 0.104 mm
     # polished), so this was 50k. With it, on 48 table 4 pairs at 20k points (seeds 40,000+, the same channels fused
-    # both ways): clean, fused within 1 um of the better channel 13 -> 20 of 24, median GT error 6.1 -> 2.1 um (rms
-    # of the pairs under 0.5 mm 78 -> 10 um; 15 better, 3 worse); noisy 13 of 24 either way, median 18 -> 11 um,
-    # rms 107 -> 65 um (12 better, 6 worse). +0.09 s a fusion. Dense scans: the edges hold it (a 200k-point cover:
-    # 0.68 -> 0.017 mm).
+    # both ways): clean, fused within 1 um of the better channel 13 -> 20 of 24, median GT error 6.1 -> 1.6 um (15
+    # better, 3 worse); noisy 13 -> 14 of 24, median 18 -> 11 um (11 better, 5 worse, one a pair both channels had
+    # missed, 0.45 -> 0.92 mm). +0.08 s a fusion. Dense scans: the edges hold it (a 200k cover: 0.68 -> 0.017 mm).
     polish_min_points: int = Field(15_000, ge=0, description="auto polishes only targets of at least this many points")
     # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
     # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
@@ -159,9 +158,10 @@ class FusionConfig(Config):
     # The polish's and the referee's minimum ends with a robust pass (registration.icp.polish_point_to_plane): pairs
     # across an edge pull it along weakly held directions. Re-fusing the cached channels of 320 table 4 pairs at 200k
     # points (five seed sets of 64): fused within 1 um of the better channel 283 -> 292; clean pairs 147 -> 154 of
-    # 160 (28 better, none worse; median GT error 1.17 -> 0.75 um), noisy 136 -> 138 (12 better, 10 worse by up to
-    # 16 um; median 4.11 -> 3.97 um); +0.1 s a fusion. A Tukey kernel from the first gate instead lost 21 pairs: from
-    # a start mm off it drops the pairs that would bring it in. Without the noise limit the noisy pairs went 16 / 16.
+    # 160 (28 better, none worse; median GT error 1.17 -> 0.75 um), noisy 136 -> 138 (7 better, 2 worse; median
+    # 4.11 -> 4.00 um); +0.1 s a fusion. A Tukey kernel from the first gate instead lost 21 pairs: from a start mm
+    # off it drops the pairs that would bring it in. The noise limit: with none the noisy pairs went 16 better / 16
+    # worse, at 0.2 spacings 12 / 10, at 0.1 7 / 2 (the clean pairs the same at all three).
     polish_robust_sigmas: float = Field(
         3.0, ge=0, description="the polish's last pass: Tukey scale in robust sigmas of the residuals (0 = no pass)"
     )
@@ -169,7 +169,7 @@ class FusionConfig(Config):
         0.1, ge=0, description="that Tukey scale is at least this x the gate (noise-free planes have a zero median)"
     )
     polish_robust_max_noise_spacings: float = Field(
-        0.2, gt=0, description="no robust pass where the residuals' robust sigma is past this many target spacings"
+        0.1, gt=0, description="no robust pass where the residuals' robust sigma is past this many target spacings"
     )
     # The symmetric polish (registration.icp.symmetric_polish): both directions' full-resolution minima and their
     # midpoint, about 2.5x the one-way polish's cost (both clouds' normals), on the polish_gates_spacings in full.

@@ -172,13 +172,16 @@ class _PlaneGICP:
     the whole iteration).
     """
 
-    def __init__(self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_dist: float):
+    def __init__(
+        self, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, max_dist: float,
+        index: KnnIndex | None = None,
+    ):  # fmt: skip
         self.p = np.asarray(source.points, dtype=np.float64)
         self.n_s = np.asarray(source.normals, dtype=np.float64)  # empty for point-to-plane: unused there
         self.y = np.asarray(target.points, dtype=np.float64)
         self.n_t = np.asarray(target.normals, dtype=np.float64)
         self.max_dist = max_dist
-        self.index = knn_index(self.y)
+        self.index = index if index is not None else knn_index(self.y)
         self._last: tuple[np.ndarray, tuple] | None = None
 
     def _match(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -255,12 +258,18 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
     """
 
     def __init__(self, source, target, max_dist: float, kernel: str, half_extent_mm: float, ratio: float,
-                 point_weight: float):  # fmt: skip
-        super().__init__(source, target, max_dist)
+                 point_weight: float, index: KnnIndex | None = None):  # fmt: skip
+        super().__init__(source, target, max_dist, index)
         self.kernel, self.L, self.ratio, self.point_weight = kernel, half_extent_mm, ratio, point_weight
 
-    def _system(self, T: np.ndarray, kernel_k: float, point_weight: float):
-        q, ok, idx = self._match(T)
+    def _system(self, T: np.ndarray, kernel_k: float, point_weight: float, sample: int = 0):
+        if sample and len(self.p) > sample:
+            # The test needs the geometry's spectrum, not every point: a spread subset, its own query (~4x cheaper).
+            q = se3.apply(T, self.p[:: len(self.p) // sample])
+            idx, d2 = nearest(self.index, q)
+            ok, idx = d2[:, 0] <= self.max_dist**2, idx[:, 0]
+        else:
+            q, ok, idx = self._match(T)
         if ok.sum() < 6:
             return None
         q, y, n = q[ok], self.y[idx[ok]], self.n_t[idx[ok]]
@@ -279,8 +288,8 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
             g = g + np.einsum("n,nia,ni->a", wp, Jp, e)
         return H, g, c
 
-    def degenerate(self, T: np.ndarray, kernel_k: float) -> bool:
-        system = self._system(T, kernel_k, 0.0)
+    def degenerate(self, T: np.ndarray, kernel_k: float, sample: int = 1000) -> bool:
+        system = self._system(T, kernel_k, 0.0, sample)
         if system is None:
             return False
         ev = np.linalg.eigvalsh(system[0])
@@ -380,11 +389,16 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
             watch = None
             if not point_to_point and not gicp and config.degenerate_eigen_ratio > 0:
                 ratio, weight = config.degenerate_eigen_ratio, config.degenerate_point_weight
-                watch = _DegenerateAwarePlaneICP(src, tgt, max_dist, config.kernel, p.extent_mm / 2, ratio, weight)
+                # The level's target index once per pair (the coarse stage verifies 10-30 hypotheses on one level).
+                index = p.cached_clouds(("knn", id(tgt)), lambda tgt=tgt: knn_index(np.asarray(tgt.points)))
+                watch = _DegenerateAwarePlaneICP(
+                    src, tgt, max_dist, config.kernel, p.extent_mm / 2, ratio, weight, index=index
+                )
             n_iter, level_converged, degenerate = 0, False, False
             while n_iter < config.max_iterations:
-                # Checked before each chunk: a far start may reach the rank-deficient stretch only on the way in.
-                if watch is not None and not degenerate and watch.degenerate(T, scale):
+                # Tested at the level's start only: the chunks of a level start near where it ends (the coarse
+                # stage's hypotheses and the channels' levels alike), and a test per chunk cost 0.1 s a pair there.
+                if watch is not None and n_iter == 0 and watch.degenerate(T, scale):
                     degenerate = True
                 if degenerate:
                     result = watch.run(T, config.chunk, scale)
