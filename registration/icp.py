@@ -265,7 +265,7 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
     def _system(self, T: np.ndarray, kernel_k: float, point_weight: float, sample: int = 0):
         if sample and len(self.p) > sample:
             # The test needs the geometry's spectrum, not every point: a spread subset, its own query (~4x cheaper).
-            q = se3.apply(T, self.p[:: len(self.p) // sample])
+            q = se3.apply(T, self.p[:: -(-len(self.p) // sample)])  # at most `sample` points
             idx, d2 = nearest(self.index, q)
             ok, idx = d2[:, 0] <= self.max_dist**2, idx[:, 0]
         else:
@@ -514,8 +514,8 @@ def polish_point_to_plane(
     `robust_sigmas` > 0: after the gates, one more pass at the last gate with Tukey weights of scale `robust_sigmas` x
     the residuals' robust sigma (1.4826 x median |r|), at least `robust_floor_gates` x that gate. Pairs across an edge
     or past the other view's boundary take a normal of another face, and their pull moves the minimum along whatever
-    the overlap holds weakly: on a gearbox housing's noise-free views the plain polish, started at the truth, ended
-    0.72 mm off and the robust pass at 0.000. Only after the plain gates: from a start 1-2 mm off the kernel rejects
+    the overlap holds weakly: on a noise-free manifold the plain polish, started at the truth, ended 39 um off and
+    with the pass 2.7 um (the test). Only after the plain gates: from a start 1-2 mm off the kernel rejects
     the very pairs that would bring it in (a clean cover, 1.7 mm off, stayed 0.6 mm off where the plain gates reach
     0.1). Not where the residuals' robust sigma at the last association is past `robust_max_noise_spacings` target
     spacings: on noisy scans the kernel cost accuracy (sigma 0.2 mm on a box: 0.0040 -> 0.0111 mm at 3 sigmas, 0.0065
