@@ -121,12 +121,13 @@ class FusionConfig(Config):
     polish_trigger_mm: float = Field(
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )
-    # Without the robust last pass the sparse scans' minimum sat off the truth (a 10k-point cover: 0.075 -> 0.104 mm
-    # polished), so this was 50k. With it, on 48 table 4 pairs at 20k points (seeds 40,000+, the same channels fused
-    # both ways): clean, fused within 1 um of the better channel 13 -> 20 of 24, median GT error 6.1 -> 1.6 um (15
-    # better, 3 worse); noisy 13 -> 14 of 24, median 18 -> 11 um (11 better, 5 worse, one a pair both channels had
-    # missed, 0.45 -> 0.92 mm). +0.08 s a fusion. Dense scans: the edges hold it (a 200k cover: 0.68 -> 0.017 mm).
-    polish_min_points: int = Field(15_000, ge=0, description="auto polishes only targets of at least this many points")
+    # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
+    # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm). With the robust last pass, 15k was
+    # measured and not kept: on 48 table 4 pairs at 20k points (seeds 40,000+) clean pairs fused within 1 um of the
+    # better channel 13 -> 20 of 24 (median GT error 6.1 -> 1.6 um) and noisy ones 13 -> 14 (median 18 -> 11 um), but
+    # `make demo`'s gearbox pairs of 2026-12-14 (20k points, sigma 0.05 mm, overlaps mostly one face) went from 0.0052
+    # to 0.079 mm (0-1) and from 0.15 to 0.35 mm (1-2): the polish slides along what the face leaves free.
+    polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
     # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
     # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
     polish_min_fitness: float = Field(
