@@ -85,7 +85,7 @@ class ICPConfig(Config):
     # every one of 40 table 4 pairs and >= 6e-4 for a pump body's bore, whose weak turn the plain step gets right).
     # Below the ratio the level adds a point-to-point term of weight `degenerate_point_weight`, which holds the free
     # directions by the points' own positions (GICP's plane covariances do the same with 1e-3). On that pair, over
-    # four voxel grids 3-6 % apart, it ended 0.03-0.10 deg from the truth; freezing those directions instead (Zhang,
+    # four voxel grids 3-6 % apart, it ended 0.03-0.12 deg from the truth; freezing those directions instead (Zhang,
     # Kaess and Singh 2016) ended up to 2.2 deg off at this ratio and held a pump body's p2p error at 1e-3.
     degenerate_eigen_ratio: float = Field(
         1e-4, ge=0, lt=1, description="point-to-plane levels: below this smallest / largest eigenvalue, regularise"
