@@ -61,7 +61,7 @@ FEATURE_NAMES = (
 # polish on every dense pair, about half the default's GT error for ~2 s more a 200k pair.
 ACCURACY_SETTING = {"polish_trigger_mm": 0.0, "polish_symmetric": True}
 # The referee at its accuracy end (FusionConfig.referee_points): every source point, its own minimum the answer on
-# noisy scans; +0.6 s a refereed 200k pair (`bench/results/medpnet-referee-adopt.json` is the bench run with it).
+# noisy scans; +0.4-0.6 s a refereed 200k pair (`bench/results/medpnet-referee-adopt.json` is the bench run with it).
 ADOPTING_REFEREE = {"referee_points": 1_000_000, "referee_adopt_noise_spacings": 0.2}
 
 
@@ -216,6 +216,8 @@ class FusionConfig(Config):
     # point costs ~0.6 s a refereed pair (0.64 -> 1.3 s of fusion, Open3D's normals of the whole target most of it)
     # and took the bench's end to end from 0.61x the peer's time to 0.78x (1.90 and 2.17 s in two runs of a slow
     # hour, against the 2 s budget), so it is not the default. A 50k sample that adopts: 81 of 94 against 83 without.
+    # With the polish's robust last pass (sixteenth session): all 320 on 292 by default against 305 (0.953) at the
+    # accuracy end, whose bench end to end read 1.62 s against the default's 1.21 s in the same hour.
     referee_points: int = Field(
         50_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
     )

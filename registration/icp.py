@@ -228,8 +228,7 @@ class _PlaneGICP:
             J = np.empty((len(q), 3, 6))
             J[:, :, :3] = -np.matmul(W, se3.hat(q))
             J[:, :, 3:] = W
-            e = np.abs(r) / kernel_k
-            w = np.where(e <= 1.0, (1.0 - e**2) ** 2, 0.0)
+            w = _robust_weights("tukey", r, kernel_k)
             Jf, wf, rf = J.reshape(-1, 6), w.reshape(-1), r.reshape(-1)
             JTJ = Jf.T @ (Jf * wf[:, None])
             JTr = Jf.T @ (wf * rf)
@@ -641,7 +640,7 @@ def _point_to_plane_fixed(
         J = np.hstack([np.cross(q, n), n])
         if robust_sigmas > 0:
             k = max(robust_sigmas * 1.4826 * float(np.median(np.abs(r))), robust_floor_mm, 1e-6)
-            w = np.where(np.abs(r) <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
+            w = _robust_weights("tukey", r, k)
             if np.count_nonzero(w) < 6:
                 break
         else:
