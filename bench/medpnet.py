@@ -23,12 +23,14 @@ import open3d as o3d
 
 from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
-from registration.fusion import ACCURACY_SETTING
+from registration.fusion import ACCURACY_SETTING, PICKING_REFEREE
 
 ABLATION_TOL_MM = 0.001  # "at least as good": within a micrometre of the better channel
 # The fusion's accuracy setting (registration.fusion.ACCURACY_SETTING, `medpnet register --accuracy`: the symmetric
 # polish on every dense pair) is measured beside the default on the same channels. The default polishes one way, only
 # where the channels disagree by more than 0.05 mm: that keeps the 2 s budget, the symmetric polish costs ~2 s more.
+# The referee's speed end (registration.fusion.PICKING_REFEREE: a 50k sample that only picks among the candidates) is
+# measured the same way, so what the default's adopting referee buys and costs is read off one run.
 METHODS = ("dcp_v2", "efficient_dcp", "icp", "ndt", "mdr", "medpnet", "open3d_fpfh_ransac_icp")
 
 
@@ -205,6 +207,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     n_points = n_points or (8000 if quick else 200_000)
     config = PipelineConfig()
     accuracy_fusion = config.fusion.model_copy(update=ACCURACY_SETTING)
+    settings = {"accuracy_setting": accuracy_fusion, "referee_pick": config.fusion.model_copy(update=PICKING_REFEREE)}
     models, load_s = _timed(lambda: load_models(config))
     dcp_v2 = _dcp_v2_model()
     if dcp_v2 is not None:
@@ -229,10 +232,21 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
             )
             e = {k: _errors(pair, res.stages[k].T_target_source)["gt_rmse_mm"] for k in ("icp", "ndt", "fused")}
             better = min(e["icp"], e["ndt"])
-            acc, acc_s = _timed(
-                lambda: fuse_transforms(src, tgt, res.stages["icp"], res.stages["ndt"], accuracy_fusion, models.fusion)  # noqa: B023
-            )
-            acc_err = _errors(pair, acc.T_target_source)
+            # Other fusion settings on the same channels: what each changes, pair by pair, without rerunning them.
+            other = {}
+            for key, fusion in settings.items():
+                alt, alt_s = _timed(
+                    lambda: fuse_transforms(src, tgt, res.stages["icp"], res.stages["ndt"], fusion, models.fusion)  # noqa: B023
+                )
+                alt_err = _errors(pair, alt.T_target_source)
+                other[key] = {
+                    "fused_mm": alt_err["gt_rmse_mm"],
+                    "rot_deg": alt_err["rot_deg"],
+                    "fused_ge_better": bool(alt_err["gt_rmse_mm"] <= better + ABLATION_TOL_MM),
+                    "polished": bool(alt.extra.get("polish", {}).get("kept", False)),
+                    "fusion_seconds": alt_s,
+                    "default_fusion_seconds": res.stages["fused"].seconds,
+                }
             abl.append(
                 {
                     "pair": i,
@@ -242,14 +256,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
                     "fused_mm": e["fused"],
                     "fused_minus_better_mm": e["fused"] - better,
                     "fused_ge_better": bool(e["fused"] <= better + ABLATION_TOL_MM),
-                    "accuracy_setting": {
-                        "fused_mm": acc_err["gt_rmse_mm"],
-                        "rot_deg": acc_err["rot_deg"],
-                        "fused_ge_better": bool(acc_err["gt_rmse_mm"] <= better + ABLATION_TOL_MM),
-                        "polished": bool(acc.extra.get("polish", {}).get("kept", False)),
-                        "fusion_seconds": acc_s,
-                        "default_fusion_seconds": res.stages["fused"].seconds,
-                    },
+                    **other,
                     "alpha": res.fusion_weights.get("ndt"),
                     "picked": res.stages["fused"].extra.get("filter", {}).get("picked"),
                 }
@@ -276,7 +283,8 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     all_abl = [a for rows in ablation.values() for a in rows]
     fused_ge = float(np.mean([a["fused_ge_better"] for a in all_abl]))
     fused_ge_strict = float(np.mean([a["fused_minus_better_mm"] <= 0 for a in all_abl]))
-    accuracy_setting = _accuracy_setting(ablation)
+    accuracy_setting = _setting(ablation, "accuracy_setting", ACCURACY_SETTING)
+    referee_pick = _setting(ablation, "referee_pick", PICKING_REFEREE)
     med, peer = table["noisy"]["medpnet"], table["noisy"]["open3d_fpfh_ransac_icp"]
     medc, peerc = table["clean"]["medpnet"], table["clean"]["open3d_fpfh_ransac_icp"]
     table4_secs = [r["seconds"] for rows in per_pair.values() for r in rows["medpnet"]]
@@ -286,6 +294,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
         "medpnet_gt_point_rmse_noisy_mm": med["gt_point_rmse_mm"],
         "fused_ge_better_channel_fraction": fused_ge,
         "fused_ge_better_channel_fraction_accuracy_setting": accuracy_setting["fused_ge_better_fraction"],
+        "fused_ge_better_channel_fraction_referee_pick": referee_pick["fused_ge_better_fraction"],
         "end_to_end_200k_seconds_accuracy_setting": timing_accuracy["seconds_mean"],
         "fused_le_better_channel_strict_fraction": fused_ge_strict,
         "end_to_end_200k_seconds": timing["seconds_mean"],
@@ -337,6 +346,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
             "fused_ge_better_fraction": fused_ge,
             "strict_fraction": fused_ge_strict,
             "accuracy_setting": accuracy_setting,
+            "referee_pick": referee_pick,
             "pairs": ablation,
         },
         "end_to_end_200k": timing,
@@ -348,22 +358,23 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     return write_results(out, result)
 
 
-def _accuracy_setting(ablation: dict) -> dict:
-    """The fusion with ACCURACY_SETTING on the same channels: ablation, accuracy, cost."""
-    rows = [a["accuracy_setting"] for r in ablation.values() for a in r]
+def _setting(ablation: dict, key: str, fusion: dict) -> dict:
+    """The fusion with `fusion` (a FusionConfig update) on the default's channels: ablation, accuracy, cost."""
+    rows = [a[key] for r in ablation.values() for a in r]
     # Fusion seconds over the default's on the same pair: what the setting adds to each pair end to end.
     added = [a["fusion_seconds"] - a["default_fusion_seconds"] for a in rows]
     out = {
-        "polish_trigger_mm": ACCURACY_SETTING["polish_trigger_mm"],
-        "fusion": ACCURACY_SETTING,
+        "fusion": fusion,
         "fused_ge_better_fraction": float(np.mean([a["fused_ge_better"] for a in rows])),
         "polished_fraction": float(np.mean([a["polished"] for a in rows])),
         "added_seconds_mean": float(np.mean(added)),
         "added_seconds_median": float(np.median(added)),
     }
+    if "polish_trigger_mm" in fusion:
+        out["polish_trigger_mm"] = fusion["polish_trigger_mm"]
     for cond, r in ablation.items():
-        mm = np.array([a["accuracy_setting"]["fused_mm"] for a in r])
-        deg = np.array([a["accuracy_setting"]["rot_deg"] for a in r])
+        mm = np.array([a[key]["fused_mm"] for a in r])
+        deg = np.array([a[key]["rot_deg"] for a in r])
         out[cond] = {
             "gt_point_rmse_mm": float(np.sqrt(np.mean(mm**2))),
             "rotation_rmse_deg": float(np.sqrt(np.mean(deg**2))),

@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import threading
 import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -27,7 +28,7 @@ from pydantic import Field
 
 from registration import metrics, se3
 from registration.config import Config
-from registration.icp import polish_point_to_plane, symmetric_polish
+from registration.icp import polish_point_to_plane, polish_target_normals, symmetric_polish
 from registration.preprocess import knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
@@ -60,9 +61,11 @@ FEATURE_NAMES = (
 # The accuracy setting (`medpnet register --accuracy`; `bench medpnet` measures it beside the default): the symmetric
 # polish on every dense pair, about half the default's GT error for ~2 s more a 200k pair.
 ACCURACY_SETTING = {"polish_trigger_mm": 0.0, "polish_symmetric": True}
-# The referee at its accuracy end (FusionConfig.referee_points): every source point, its own minimum the answer on
-# noisy scans; +0.4-0.6 s a refereed 200k pair (`bench/results/medpnet-referee-adopt.json` is the bench run with it).
+# The referee's two ends (FusionConfig.referee_points): every source point, its own minimum the answer on noisy
+# scans (the default since the seventeenth session), or a 50k-point sample that only picks among the candidates,
+# ~0.2-0.4 s less a refereed noisy 200k pair (`bench medpnet` measures it beside the default on the same channels).
 ADOPTING_REFEREE = {"referee_points": 1_000_000, "referee_adopt_noise_spacings": 0.2}
+PICKING_REFEREE = {"referee_points": 50_000, "referee_adopt_noise_spacings": 0.0}
 
 
 class FusionConfig(Config):
@@ -208,18 +211,18 @@ class FusionConfig(Config):
     referee_trigger_mm: float = Field(
         0.005, ge=0, description="the referee runs when the channels disagree by more than this (and do not polish)"
     )
-    # The referee's two ends (ADOPTING_REFEREE, above, sets the accuracy end): a 50k-point sample that only picks, the
-    # default, or every source point with its own minimum adopted where the scan is noisy. Over 320 table 4 pairs at
+    # The referee's two ends (ADOPTING_REFEREE and PICKING_REFEREE, above): every source point with its own minimum
+    # adopted where the scan is noisy, the default, or a 50k-point sample that only picks. Over 320 table 4 pairs at
     # 200k points (five seed sets, channels cached, the fusion rerun; two sets new and held out while choosing) the
-    # 165 refereed pairs fused within 1 um of the better channel on 145 at the default and 161 at the accuracy end,
-    # all 320 on 283 against 299 (0.884 -> 0.934), noisy GT RMSE on `bench medpnet` 0.0067 -> 0.0059 mm; but every
-    # point costs ~0.6 s a refereed pair (0.64 -> 1.3 s of fusion, Open3D's normals of the whole target most of it)
-    # and took the bench's end to end from 0.61x the peer's time to 0.78x (1.90 and 2.17 s in two runs of a slow
-    # hour, against the 2 s budget), so it is not the default. A 50k sample that adopts: 81 of 94 against 83 without.
-    # With the polish's robust last pass (sixteenth session): all 320 on 292 by default against 305 (0.953) at the
-    # accuracy end, whose bench end to end read 1.62 s against the default's 1.21 s in the same hour.
+    # 165 refereed pairs fused within 1 um of the better channel on 164 against 151 at the speed end, all 320 on 305
+    # against 292 (0.953 against 0.912; before the polish's robust last pass 299 against 283). The cost is Open3D's
+    # normals of the whole target (~0.27 s at 200k points) and the converged minimum: it took the bench's end to end
+    # from 1.21 to 1.62 s (1.90-2.17 s in a slow hour) while it was opt-in. The pipeline now estimates those normals on
+    # the channel thread NDT frees on noisy dense scans (prefetch_polish_normals), and `bench medpnet` (seventeenth
+    # session) read 1.55 s end to end against the peer's 2.19, 64 of 64 against the speed end's 63 on the same channels,
+    # for 0.08 s more fusion a pair. A 50k sample that adopts: 81 of 94 refereed pairs against 83 without adopting.
     referee_points: int = Field(
-        50_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
+        1_000_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
     )
     referee_associations: int = Field(
         2, ge=1, description="nearest-neighbour associations of the referee's minimum where it only picks"
@@ -230,7 +233,7 @@ class FusionConfig(Config):
     # the pick on 52, but on clean scans its sampling bias (2-9 um) lost to a channel on 15 of 33. Residual / spacing
     # ran 0.02-0.17 on clean pairs, 0.08-0.70 on noisy ones; 0.14-0.25 gave the same picks.
     referee_adopt_noise_spacings: float = Field(
-        0.0, ge=0, description="residual past this many target spacings: the referee's minimum is the answer (0: off)"
+        0.2, ge=0, description="residual past this many target spacings: the referee's minimum is the answer (0: off)"
     )
     referee_tolerance: float = Field(
         0.05, ge=0, description="the referee's pick is kept unless it scores worse than the filter's by more than this"
@@ -649,6 +652,25 @@ class ResidualSurface:
         self.plausible_ratio = config.plausible_ratio
         self.plane_k = min(config.plane_k, len(target))
         self.tangent_weight = config.tangent_weight if self.plane_k > 1 else 0.0
+        # The whole target's polish normals ((len, spacing) they were made for, normals): the polish's and the
+        # referee's, estimated once, maybe ahead on another thread (`prefetch_polish_normals`), hence the lock.
+        self._polish_normals: tuple[tuple[int, float], np.ndarray] | None = None
+        self._polish_lock = threading.Lock()
+
+    def polish_normals(self, target: np.ndarray, spacing_mm: float, wait: bool = True) -> np.ndarray | None:
+        """The whole target's normals as the polish estimates them at spacing_mm, computed once. `wait` False: only
+        if they are there already (None otherwise, and while another thread is computing them)."""
+        key = (len(target), float(spacing_mm))
+        if not self._polish_lock.acquire(blocking=wait):
+            return None
+        try:
+            if self._polish_normals is None or self._polish_normals[0] != key:
+                if not wait:
+                    return None
+                self._polish_normals = (key, polish_target_normals(np.asarray(target), spacing_mm))
+            return self._polish_normals[1]
+        finally:
+            self._polish_lock.release()
 
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         return nearest(self.index, q, k)
@@ -747,6 +769,34 @@ def residual_surface(target: np.ndarray, config: FusionConfig | None = None) -> 
     """The fusion's residual surface of a target, as `fuse_transforms` builds it (same seed, same subset)."""
     config = config or FusionConfig()
     return ResidualSurface(target, config, np.random.default_rng(config.seed))
+
+
+def prefetch_polish_normals(
+    surface: ResidualSurface,
+    source: np.ndarray,
+    target: np.ndarray,
+    T_ndt: np.ndarray,
+    config: FusionConfig | None = None,
+) -> bool:
+    """Estimate, ahead, the whole target's normals that the polish and the adopting referee use (a 200k target:
+    ~0.27 s on one core; Open3D's estimate releases the GIL): the pipeline runs this on the channel thread NDT frees
+    while ICP still runs. Only where the fusion will use them whatever ICP ends with, a dense target on a noisy scan
+    (NDT's pose scores past 0.8 x referee_adopt_noise_spacings target spacings, the 0.8 leaving room for ICP to score
+    lower): 159 of the 160 noisy table 4 pairs of the 320 re-fused were refereed or polished. On clean scans a fifth
+    of the pairs (channels within 5 um) use neither, and normals computed ahead cost those ~0.16 s (measured when
+    every pair prefetched). False where nothing was done."""
+    config = config or FusionConfig()
+    target = np.asarray(target, dtype=np.float64)
+    if len(target) < config.polish_min_points or config.referee_adopt_noise_spacings <= 0 or not config.referee:
+        return False
+    if not se3.is_rigid(T_ndt, 1e-4):
+        return False
+    check = sample_points(source, config.n_check_points, config.seed)
+    score = surface.common_scores(check, {"ndt": T_ndt})[0]["ndt"]
+    if not score > 0.8 * config.referee_adopt_noise_spacings * surface.spacing_mm:
+        return False
+    surface.polish_normals(target, point_spacing_mm(target, robust_extent_mm(target)))
+    return True
 
 
 def sample_points(points: np.ndarray, n: int, seed: int) -> np.ndarray:
@@ -962,11 +1012,13 @@ def _referee(
         if adopt else {"max_associations": config.referee_associations}
     )  # fmt: skip
     # One gate: the start is within the disagreement (< 0.05 mm). Normals only for the target points touched where a
-    # sample touches a small part of the target; for a whole 200k scan Open3D's for all were cheaper (0.5 s, not 0.8).
-    normals = "touched" if 2 * len(sample) < len(target) else "all"
+    # sample touches a small part of the target, unless the whole target's are there already (estimated ahead); for
+    # a whole 200k scan Open3D's for all were cheaper (0.5 s, not 0.8).
+    touched = 2 * len(sample) < len(target)
+    normals = surface.polish_normals(target, spacing, wait=not touched)
     T_ref = polish_point_to_plane(
         sample, target, T, spacing, gates_spacings=(config.referee_gate_spacings,), target_index=index,
-        normals=normals, **_robust(config), **converge,
+        target_normals=normals, normals="touched", **_robust(config), **converge,
     )  # fmt: skip
     candidates = {"filter": T, **channels}
     distances = {k: metrics.gt_point_rmse_mm(check, C, T_ref) for k, C in candidates.items()}
@@ -1030,7 +1082,7 @@ def _polish(
         T_pol = polish_point_to_plane(
             source, target, T, spacing, gates_spacings=tuple(gates), max_associations=config.polish_max_associations,
             reassociate_spacings=config.polish_reassociate_spacings, extrapolate=config.polish_extrapolate,
-            target_index=index, **_robust(config),
+            target_index=index, target_normals=surface.polish_normals(target, spacing), **_robust(config),
         )  # fmt: skip
     scores, _ = surface.common_scores(check, {"fused": T, "polished": T_pol})
     # RMS motion of the check points: a pose change, not a corner's swing.

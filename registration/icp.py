@@ -472,13 +472,24 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
     )
 
 
+# The polish's target normals: up to 20 neighbours within 2.5 target spacings (see polish_point_to_plane).
+POLISH_NORMAL_SPACINGS = 2.5
+POLISH_NORMALS_MAX_NN = 20
+
+
+def polish_target_normals(target: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """(N, 3) normals of the whole target as `polish_point_to_plane` estimates them by default, for its
+    `target_normals` where they are computed ahead (the pipeline does it on a channel thread left free)."""
+    return estimate_normals(target, POLISH_NORMAL_SPACINGS * spacing_mm, POLISH_NORMALS_MAX_NN)
+
+
 def polish_point_to_plane(
     source: np.ndarray,
     target: np.ndarray,
     T_target_source: np.ndarray,
     spacing_mm: float,
-    normal_spacings: float = 2.5,
-    normals_max_nn: int = 20,
+    normal_spacings: float = POLISH_NORMAL_SPACINGS,
+    normals_max_nn: int = POLISH_NORMALS_MAX_NN,
     gates_spacings: tuple[float, ...] = (1.5, 0.5),
     max_associations: int = 3,
     reassociate_spacings: float = 0.05,

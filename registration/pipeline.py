@@ -18,7 +18,14 @@ from registration import se3
 from registration.channels import channel_pool, collect_channels, run_channels, submit_channels
 from registration.coarse import CoarseConfig, coarse_align, load_coarse_model
 from registration.config import Config
-from registration.fusion import FusionConfig, FusionModel, fuse_transforms, load_fusion_model, residual_surface
+from registration.fusion import (
+    FusionConfig,
+    FusionModel,
+    fuse_transforms,
+    load_fusion_model,
+    prefetch_polish_normals,
+    residual_surface,
+)
 from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
 from registration.preprocess import Prepared, as_points, knn_index, nearest, prepare
@@ -34,6 +41,9 @@ class PipelineConfig(Config):
     ndt: NDTConfig = Field(default_factory=NDTConfig)
     fusion: FusionConfig = Field(default_factory=FusionConfig)
     parallel: bool = Field(True, description="run the ICP and NDT channels in parallel threads")
+    prefetch_polish_normals: bool = Field(
+        True, description="with parallel: estimate the target's polish normals on the channel thread NDT frees"
+    )
     min_points: int = Field(50, ge=3, description="fewer points in a cloud than this is bad input")
     min_fitness: float = Field(
         0.15, ge=0, le=1, description="fused inlier fraction below this: no overlap, the pair fails"
@@ -247,6 +257,14 @@ def _is_mesh(target) -> bool:
     return hasattr(target, "vertices") and hasattr(target, "triangles")
 
 
+def _prefetch_normals(surface_future, ndt_future, source, target, config: PipelineConfig) -> bool:
+    try:
+        T_ndt = ndt_future.result().T_target_source
+    except Exception:
+        return False  # the channel's failure is reported where the channels are collected
+    return prefetch_polish_normals(surface_future.result(), source, target, T_ndt, config.fusion)
+
+
 def register(
     source: np.ndarray,
     target,
@@ -271,7 +289,7 @@ def register(
     # both fine channels.
     prepared = prepare(source, target, None)
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared, target_is_scan)
-    surface = None
+    surface, normals_future = None, None
     # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
     prepared, icp_config = fine_start(prepared, coarse, config)
     if config.parallel:
@@ -281,6 +299,12 @@ def register(
         surface_future = channel_pool().submit(residual_surface, target, config.fusion)
         # And the target's range image for the final pose's visibility test (cached on the pair, ~0.1 s).
         view_future = channel_pool().submit(scan_view, prepared, config.coarse.visibility) if target_is_scan else None
+        # Then, on a noisy dense scan, the whole target's normals for the polish or the referee (~0.27 s at 200k
+        # points, one core) while ICP may still run; the fusion waits for them only where it uses them.
+        if config.prefetch_polish_normals:
+            normals_future = channel_pool().submit(
+                _prefetch_normals, surface_future, futures[1], source, target, config
+            )
         icp, ndt = collect_channels(futures, coarse.T_target_source)
         surface = surface_future.result()
         if view_future is not None:
@@ -294,6 +318,8 @@ def register(
         source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan,
         ruled_out=prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config),
     )  # fmt: skip
+    if normals_future is not None:
+        normals_future.cancel()  # not started: the fusion did without them; nothing else waits on it
     review_visibility(prepared, fused, config.coarse.visibility, target_is_scan)
 
     error = None

@@ -13,6 +13,7 @@ from registration import metrics, se3
 from registration.fusion import (
     ADOPTING_REFEREE,
     DEFAULT_MODEL,
+    PICKING_REFEREE,
     FusionConfig,
     FusionTriple,
     ResidualSurface,
@@ -22,6 +23,7 @@ from registration.fusion import (
     fusion_features,
     load_fusion_model,
     make_triple,
+    prefetch_polish_normals,
     residual_surface,
     sample_points,
     train_fusion,
@@ -447,11 +449,35 @@ def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
     assert se3.is_rigid(fused.T_target_source, 1e-9)
     adopted = metrics.gt_point_rmse_mm(source, fused.T_target_source, T_gt)
     assert adopted < 0.5 * better  # 0.004 mm against the channels' 0.012 and 0.018
-    # Off (the default), the referee can only hand back one of the candidates, no nearer than the better channel.
-    off_config = config.model_copy(update={"referee_adopt_noise_spacings": 0.0})
+    # At its speed end the referee can only hand back one of the candidates, no nearer than the better channel.
+    off_config = config.model_copy(update=PICKING_REFEREE)
     off = fuse_transforms(noisy_source, noisy_target, icp, ndt, off_config)
     assert not off.extra["referee"]["adopted"]
     assert metrics.gt_point_rmse_mm(source, off.T_target_source, T_gt) > adopted
+
+
+def test_normals_estimated_ahead_on_a_noisy_scan_leave_the_fusion_as_it_was(views):
+    source, target, T_gt = views
+    rng = np.random.default_rng(5)
+    noisy_target = target + rng.normal(0.0, 0.2, target.shape)
+    noisy_source = source + rng.normal(0.0, 0.2, source.shape)
+    icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
+    ndt = _stage("ndt", se3.make_T(None, [0.0, 0.012, 0.0]) @ T_gt)
+    config = FusionConfig(use_model=False, polish_min_points=1000)
+    ahead = residual_surface(noisy_target, config)
+    assert prefetch_polish_normals(ahead, noisy_source, noisy_target, ndt.T_target_source, config)
+    spacing = point_spacing_mm(noisy_target, robust_extent_mm(noisy_target))
+    normals = ahead.polish_normals(noisy_target, spacing, wait=False)
+    assert normals is not None and normals.shape == noisy_target.shape
+    with_ahead = fuse_transforms(noisy_source, noisy_target, icp, ndt, config, surface=ahead)
+    without = fuse_transforms(noisy_source, noisy_target, icp, ndt, config)
+    assert with_ahead.extra["referee"]["adopted"] and without.extra["referee"]["adopted"]
+    np.testing.assert_allclose(with_ahead.T_target_source, without.T_target_source, atol=1e-9)
+    assert metrics.gt_point_rmse_mm(source, with_ahead.T_target_source, T_gt) < 0.01
+    # A clean scan gets none ahead: a fifth of clean dense pairs neither polish nor are refereed.
+    clean = residual_surface(target, config)
+    assert not prefetch_polish_normals(clean, source, target, ndt.T_target_source, config)
+    assert clean.polish_normals(target, point_spacing_mm(target, robust_extent_mm(target)), wait=False) is None
 
 
 def test_channels_far_apart_that_fit_alike_are_marked_for_review(views):
