@@ -219,8 +219,9 @@ class FusionConfig(Config):
     # normals of the whole target (~0.27 s at 200k points) and the converged minimum: it took the bench's end to end
     # from 1.21 to 1.62 s (1.90-2.17 s in a slow hour) while it was opt-in. The pipeline now estimates those normals on
     # the channel thread NDT frees on noisy dense scans (prefetch_polish_normals), and `bench medpnet` (seventeenth
-    # session) read 1.55 s end to end against the peer's 2.19, 64 of 64 against the speed end's 63 on the same channels,
-    # for 0.08 s more fusion a pair. A 50k sample that adopts: 81 of 94 refereed pairs against 83 without adopting.
+    # session, two runs) read 1.47 and 1.55 s end to end against the peer's 1.88 and 2.19, 64 of 64 against the speed
+    # end's 63 on the same channels, for 0.09 s more fusion a pair. A 50k sample that adopts: 81 of 94 refereed pairs
+    # against 83 without adopting.
     referee_points: int = Field(
         1_000_000, ge=1000, description="source points of the referee's point-to-plane minimum (past the scan's: all)"
     )

@@ -260,6 +260,7 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
                  point_weight: float, index: KnnIndex | None = None):  # fmt: skip
         super().__init__(source, target, max_dist, index)
         self.kernel, self.L, self.ratio, self.point_weight = kernel, half_extent_mm, ratio, point_weight
+        self.last_ratio: float | None = None  # smallest / largest eigenvalue at the last test
 
     def _system(self, T: np.ndarray, kernel_k: float, point_weight: float, sample: int = 0):
         if sample and len(self.p) > sample:
@@ -292,6 +293,7 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
         if system is None:
             return False
         ev = np.linalg.eigvalsh(system[0])
+        self.last_ratio = float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
         return bool(ev[0] < self.ratio * ev[-1])
 
     def run(self, T: np.ndarray, iterations: int, kernel_k: float) -> _Result:
@@ -428,6 +430,8 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                     "rmse_mm": float(result.inlier_rmse),
                     "converged": level_converged,
                     "degenerate": degenerate,
+                    # Smallest / largest eigenvalue of the level's point-to-plane normal equations (None: not tested).
+                    "eigen_ratio": watch.last_ratio if watch is not None else None,
                     "seconds": time.perf_counter() - t_level,
                 }
             )

@@ -49,6 +49,26 @@ class StageResult:
 STAGES = ("coarse", "icp", "ndt", "fused")
 
 
+def weakly_held(icp: StageResult | None) -> str | None:
+    """Why the overlap holds the pose weakly, or None: an ICP level found its point-to-plane normal equations rank
+    deficient (`registration.icp.ICPConfig.degenerate_eigen_ratio`). The level then holds the free directions with a
+    point-to-point term, but the final position along them rests on few points: `make demo`'s gearbox housing, whose
+    overlap is mostly one face, ended 0.15 mm off unflagged before this reason (the only one of its 6 pairs, and of
+    the 64 table 4 pairs of `bench medpnet` none, whose levels tested 4e-3 or more)."""
+    if icp is None:
+        return None
+    levels = [lv for lv in icp.extra.get("levels", []) if lv.get("degenerate")]
+    if not levels:
+        return None
+    worst = min(levels, key=lambda lv: lv.get("eigen_ratio") or 0.0)
+    ratio = worst.get("eigen_ratio")
+    ratio_text = f", smallest / largest eigenvalue {ratio:.1e}" if ratio is not None else ""
+    return (
+        f"overlap weakly held: ICP's point-to-plane fit at the {worst['voxel_mm']:.2f} mm level leaves a direction "
+        f"free{ratio_text} (mostly one surface?): the position along it may be off"
+    )
+
+
 @dataclass
 class RegistrationResult:
     """The whole pipeline's answer for one pair: the fused transform plus every stage's own result."""
@@ -66,13 +86,14 @@ class RegistrationResult:
     @property
     def review(self) -> str | None:
         """Why a person should look at this registered pair, or None: the coarse pose was not unique (a
-        near-symmetric part without a prior), the target's sensor rules the final pose out, or the two channels ended
-        far apart with fits no residual can rank."""
+        near-symmetric part without a prior), the target's sensor rules the final pose out, the two channels ended
+        far apart with fits no residual can rank, or the overlap leaves the pose weakly held (mostly one surface)."""
         coarse, fused = self.stages.get("coarse"), self.stages.get("fused")
         reasons = [
             f"coarse pose ambiguous: {coarse.extra['ambiguous']}" if coarse and coarse.extra.get("ambiguous") else None,
             f"visibility: {fused.extra['review']}" if fused and fused.extra.get("review") else None,
             f"fusion: {fused.extra['channels_review']}" if fused and fused.extra.get("channels_review") else None,
+            weakly_held(self.stages.get("icp")),
         ]
         return "; ".join(r for r in reasons if r) or None
 

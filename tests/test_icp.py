@@ -7,6 +7,7 @@ import pytest
 
 from registration import metrics, se3
 from registration.icp import ICPConfig, multiscale_icp, polish_point_to_plane
+from registration.results import weakly_held
 from registration.synthetic import make_pair
 
 OFFSET = {"rotation": "fixed", "rotation_deg": 10.0, "translation": "fixed", "translation_mm": 50.0}
@@ -127,32 +128,14 @@ def test_the_polish_extrapolates_a_slide_along_a_weakly_held_axis():
     assert gt_um(jumped) < 40.0 and gt_um(plain) > 2.0 * gt_um(jumped)
 
 
-def _gearbox_pair_on_one_face():
-    """`make demo`'s production day 2026-12-14 (seed 0), gearbox housing SYN39964-00000, views 2 -> 1 at 20k points:
-    an overlap that is mostly one face, so point-to-plane holds only four of the six degrees of freedom there.
-    Returns (source, target, T_target_source truth, the robot's T_target_source)."""
-    from registration.synthetic.config import ScannerConfig, SynthConfig
-    from registration.synthetic.dataset import synth_part
-
-    cfg = SynthConfig(parts=3, views=3, seed=39_964, scanner=ScannerConfig(n_points=20_000, noise_mm=0.05))
-    sp = synth_part(cfg, 0)
-    target, source = sp.views[1], sp.views[2]
-
-    def robot(v):
-        return v.T_world_tcp @ sp.T_tcp_sensor
-
-    prior = se3.invert(robot(target)) @ robot(source)
-    return source.view.points, target.view.points, sp.pairs[1].T_target_source, prior
-
-
-def test_a_point_to_plane_level_leaves_what_the_overlap_does_not_hold_where_it_starts():
+def test_a_point_to_plane_level_leaves_what_the_overlap_does_not_hold_where_it_starts(gearbox_pair_on_one_face):
     # Started at the exact truth, the coarse stage's tight verification (point-to-plane at 3.2 and 1.6 mm, gates of
     # two voxels) turned this pair 45 deg and lost every correspondence: the wrong pairings of a coarse gate push
     # along the two directions the face leaves free (relative eigenvalues ~1e-5), and an undamped step follows.
     from registration.icp import align_prepared
     from registration.preprocess import prepare
 
-    source, target, truth, _ = _gearbox_pair_on_one_face()
+    source, target, truth, _ = gearbox_pair_on_one_face
     prepared = prepare(source, target, truth)
     cfg = ICPConfig(method="point_to_plane", final_method="same", coarse_point_to_point=0, voxels_mm=[3.2, 1.6],
                     final_level=False, coarse_correspondence_factor=2.0, correspondence_factor=2.0)  # fmt: skip
@@ -166,6 +149,10 @@ def test_a_point_to_plane_level_leaves_what_the_overlap_does_not_hold_where_it_s
     p = _pair("manifold")
     r = multiscale_icp(p.source, p.target, np.eye(4))
     assert not any(level["degenerate"] for level in r.extra["levels"])
+    # What a user reads (RegistrationResult.review): the weakly held one named with its level, the other not at all.
+    assert "overlap weakly held" in weakly_held(held) and weakly_held(r) is None
+    tested = [level["eigen_ratio"] for level in r.extra["levels"] if level["eigen_ratio"] is not None]
+    assert tested and min(tested) >= cfg.degenerate_eigen_ratio  # point-to-plane levels tested; GICP's are not
 
 
 def test_the_polish_robust_pass_removes_the_pull_of_pairs_across_edges():

@@ -54,6 +54,19 @@ def test_register_recovers_ground_truth_end_to_end(config, models, seed, noise):
     np.testing.assert_allclose(back.T_target_source, res.T_target_source)
 
 
+def test_an_overlap_that_is_mostly_one_face_is_marked_for_review(config, models, gearbox_pair_on_one_face):
+    # `make demo`'s gearbox housing, views 2 -> 1 (tests/test_icp.py builds the same pair): the overlap is mostly one
+    # face, an ICP level finds its point-to-plane normal equations rank deficient, and the final position along the
+    # face rests on few points (the flow ended this pair 0.15 mm off). A user must hear of it.
+    source, target, truth, prior = gearbox_pair_on_one_face
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    assert metrics.rotation_error_deg(res.T_target_source, truth) < 1.0  # registered, not flipped
+    assert any(level["degenerate"] for level in res.stages["icp"].extra["levels"])
+    assert res.review is not None and "overlap weakly held" in res.review, res.review
+    assert RegistrationResult.from_json(res.to_json()).review == res.review  # the archived JSON says it too
+
+
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_may_start_at_the_verified_voxel(
     config, models
 ):
