@@ -657,6 +657,9 @@ class ResidualSurface:
         # referee's, estimated once, maybe ahead on another thread (`prefetch_polish_normals`), hence the lock.
         self._polish_normals: tuple[tuple[int, float], np.ndarray] | None = None
         self._polish_lock = threading.Lock()
+        # The lazy per-point caches below are filled by whichever thread scores first (the prefetch scores NDT's pose
+        # while the fusion may start): one thread at a time, so no one reads a row half written.
+        self._cache_lock = threading.Lock()
 
     def polish_normals(self, target: np.ndarray, spacing_mm: float, wait: bool = True) -> np.ndarray | None:
         """The whole target's normals as the polish estimates them at spacing_mm, computed once. `wait` False: only
@@ -678,19 +681,21 @@ class ResidualSurface:
 
     def normals(self, idx: np.ndarray) -> np.ndarray:
         """Normals (PCA of k neighbours) of target points idx, computed once each."""
-        missing = np.unique(idx[np.isnan(self._normals[idx, 0])])
-        if len(missing):
-            nb, _ = self._knn(self.points[missing], self.k)
-            self._normals[missing] = pca_planes(self.points, nb)[1]
-        return self._normals[idx]
+        with self._cache_lock:
+            missing = np.unique(idx[np.isnan(self._normals[idx, 0])])
+            if len(missing):
+                nb, _ = self._knn(self.points[missing], self.k)
+                self._normals[missing] = pca_planes(self.points, nb)[1]
+            return self._normals[idx]
 
     def planes(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(centroid, normal) of the plane_k-neighbourhood of target points idx, computed once each."""
-        missing = np.unique(idx[np.isnan(self._centroids[idx, 0])])
-        if len(missing):
-            nb, _ = self._knn(self.points[missing], self.plane_k)
-            self._centroids[missing], self._plane_normals[missing] = pca_planes(self.points, nb)
-        return self._centroids[idx], self._plane_normals[idx]
+        with self._cache_lock:
+            missing = np.unique(idx[np.isnan(self._centroids[idx, 0])])
+            if len(missing):
+                nb, _ = self._knn(self.points[missing], self.plane_k)
+                self._centroids[missing], self._plane_normals[missing] = pca_planes(self.points, nb)
+            return self._centroids[idx], self._plane_normals[idx]
 
     def residuals(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Residual r to the local target plane, nearest-point distance d, the plane's point y and normal n.
