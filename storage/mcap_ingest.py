@@ -72,6 +72,29 @@ def _matrix(d: dict, key: str, path: Path) -> np.ndarray:
     return T
 
 
+def read_pose_file(path: str | os.PathLike) -> np.ndarray:
+    """T_world_sensor (4x4, mm) of one view from its inbox pose file (`view-<k>.pose.json`: the robot's T_world_tcp
+    and the hand-eye T_tcp_sensor); InputError names the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such pose file")
+    pose = _read_json(path)
+    return _matrix(pose, "T_world_tcp", path) @ _matrix(pose, "T_tcp_sensor", path)
+
+
+def read_prior_file(path: str | os.PathLike) -> np.ndarray:
+    """A robot-pose prior T_target_source (4x4, mm) from JSON: the matrix itself, or an object with
+    "T_target_source" (what `medpnet register --out` writes, so an earlier result can seed a rerun)."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(path, "no such prior file") from None
+    except (OSError, ValueError) as e:
+        raise InputError(path, f"not a readable JSON file ({e})") from None
+    return _matrix(d if isinstance(d, dict) else {"T_target_source": d}, "T_target_source", path)
+
+
 def read_inbox_part(part_dir: str | os.PathLike) -> SensorLog:
     """One part's folder of the inbox (views + pose files) as a SensorLog; InputError names any bad file."""
     part_dir = Path(part_dir)

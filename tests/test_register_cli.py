@@ -180,3 +180,45 @@ def test_the_summary_warns_when_the_coarse_pose_is_ambiguous():
     assert text.splitlines()[-1] == f"  warning: coarse pose ambiguous: {why}"
     stages["coarse"].extra["ambiguous"] = None
     assert "warning" not in _summary("a -> b", RegistrationResult(np.eye(4), 0.99, 0.01, 1.2, stages))
+
+
+def test_a_robot_pose_prior_from_pose_files_or_a_prior_file_seeds_the_pair(tmp_path):
+    # An inbox part as the scanner cell delivers it: view-<k>.ply in the sensor frame and view-<k>.pose.json with
+    # the robot's T_world_tcp and the hand-eye T_tcp_sensor (robot noise 0.25 mm / 0.02 deg).
+    from registration.synthetic.config import ScannerConfig, SynthConfig
+    from registration.synthetic.dataset import synth_part
+    from storage.datasets import write_inbox_part
+
+    sp = synth_part(SynthConfig(parts=1, views=2, seed=5, scanner=ScannerConfig(n_points=8000)), 0)
+    d = write_inbox_part(tmp_path / "inbox", "2026-12-14", sp, "cell-1")
+    truth = sp.pairs[0].T_target_source  # view 1 onto view 0
+    src, tgt = d / "view-1.ply", d / "view-0.ply"
+    out = tmp_path / "r.json"
+    poses = ("--source-pose", d / "view-1.pose.json", "--target-pose", d / "view-0.pose.json")
+    r = _invoke(src, tgt, *poses, "--out", out)
+    assert r.exit_code == 0, r.output
+    res = RegistrationResult.from_json(json.loads(out.read_text()))
+    assert "prior" in [h["name"] for h in res.stages["coarse"].extra["hypotheses"]]
+    assert metrics.rotation_error_deg(res.T_target_source, truth) < 0.1
+    assert "coarse:" in r.stdout  # the summary says which hypothesis won
+    # The same prior as a file (here: that result), and in a pairs file next to a pair whose pose file is missing.
+    r = _invoke(src, tgt, "--prior", out, "--out", tmp_path / "r2.json")
+    assert r.exit_code == 0, r.output
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(json.dumps([
+        {"id": "posed", "source": str(src), "target": str(tgt),
+         "source_pose": str(d / "view-1.pose.json"), "target_pose": str(d / "view-0.pose.json")},
+        {"id": "no-pose", "source": str(src), "target": str(tgt),
+         "source_pose": str(d / "view-9.pose.json"), "target_pose": str(d / "view-0.pose.json")},
+    ]))  # fmt: skip
+    r = _invoke("--pairs", pairs, "--out", tmp_path / "rows.json", "--quiet")
+    rows = {row["id"]: row for row in json.loads((tmp_path / "rows.json").read_text())}
+    assert r.exit_code == 1 and "T_target_source" in rows["posed"]
+    assert "view-9.pose.json" in rows["no-pose"]["error"] and "no such pose file" in rows["no-pose"]["error"]
+    # Bad prior input: one line naming the file; half a pose pair is a usage error.
+    bad = tmp_path / "bad.json"
+    bad.write_text("[[1, 0], [0, 1]]")
+    r = _invoke(src, tgt, "--prior", bad)
+    assert r.exit_code == 1 and str(bad) in r.stderr and "4x4" in r.stderr and "Traceback" not in r.output
+    r = _invoke(src, tgt, "--source-pose", d / "view-1.pose.json")
+    assert r.exit_code == 2 and "go together" in r.stderr

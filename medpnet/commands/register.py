@@ -39,13 +39,35 @@ def _read_inputs(source_path: Path, target_path: Path):
         raise _Fail(str(e)) from None
 
 
-def _register_files(source_path: Path, target_path: Path, config, models, inputs=None):
-    """Read both files (unless `inputs` has them) and register them; problems come back as _Fail."""
+def _prior(prior: Path | None, source_pose: Path | None, target_pose: Path | None):
+    """The robot-pose prior T_target_source, or None: from a prior file, or from the two views' inbox pose files
+    (inv(T_world_sensor_target) T_world_sensor_source, as the nightly flow builds it). A bad file: _Fail naming it."""
+    from registration import se3
+    from storage.clouds import InputError
+    from storage.mcap_ingest import read_pose_file, read_prior_file
+
+    if prior is not None and (source_pose is not None or target_pose is not None):
+        raise _Fail("give either --prior or --source-pose/--target-pose, not both", EXIT_USAGE)
+    if (source_pose is None) != (target_pose is None):
+        raise _Fail("--source-pose and --target-pose go together (one pose file a view)", EXIT_USAGE)
+    try:
+        if prior is not None:
+            return read_prior_file(prior)
+        if source_pose is not None:
+            return se3.invert(read_pose_file(target_pose)) @ read_pose_file(source_pose)
+    except InputError as e:
+        raise _Fail(str(e)) from None
+    return None
+
+
+def _register_files(source_path: Path, target_path: Path, config, models, inputs=None, prior=None):
+    """Read both files (unless `inputs` has them) and register them (`prior`: the robot-pose T_target_source);
+    problems come back as _Fail."""
     from registration.pipeline import register
 
     source, target = inputs if inputs is not None else _read_inputs(source_path, target_path)
     try:
-        result = register(source, target, config, models)
+        result = register(source, target, config, models, prior_T_target_source=prior)
     except ValueError as e:
         # The pipeline names "source" or "target": say which file that is.
         msg = str(e)
@@ -77,6 +99,9 @@ def _summary(name: str, result) -> str:
         # Each stage's rmse is its own measure (ICP: point-to-point on its final subsets, about a point spacing).
         f"  stages (fitness/own rmse/time): {stages}",
     ]
+    coarse = result.stages.get("coarse")
+    if coarse is not None and coarse.message:
+        lines.append(f"  coarse: {coarse.message}")  # which hypothesis won, and whether a robot-pose prior was kept
     fused = result.stages.get("fused")
     extra = fused.extra if fused is not None else {}
     if extra.get("channel_scores_mm"):
@@ -147,11 +172,18 @@ def _run_pairs(pairs_path: Path, out: Path, settings, quiet: bool, debug: bool) 
     models = _models(settings.pipeline)
     base = pairs_path.resolve().parent
     rows, failed = [], 0
+
+    def path(pair, key):
+        return (
+            None if pair.get(key) is None else (Path(pair[key]) if Path(pair[key]).is_absolute() else base / pair[key])
+        )
+
     for pair in track(pairs, "registering", quiet=quiet):
         pid = str(pair["id"])
-        src, tgt = (Path(pair[k]) if Path(pair[k]).is_absolute() else base / pair[k] for k in ("source", "target"))
+        src, tgt = path(pair, "source"), path(pair, "target")
         try:
-            result, _, _ = _register_files(src, tgt, settings.pipeline, models)
+            prior = _prior(path(pair, "prior"), path(pair, "source_pose"), path(pair, "target_pose"))
+            result, _, _ = _register_files(src, tgt, settings.pipeline, models, prior=prior)
         except _Fail as e:
             rows.append({"id": pid, "error": str(e)})
             failed += 1
@@ -181,7 +213,22 @@ def register_command(
     out: Path | None = typer.Option(None, "--out", help="Write the result JSON here (a list with --pairs)."),
     config: Path | None = typer.Option(None, "--config", "-c", help="YAML from `medpnet config dump`."),
     archive: Path | None = typer.Option(None, "--archive", help="Also write an MCAP archive of the result."),
-    pairs: Path | None = typer.Option(None, "--pairs", help='JSON list of {"id", "source", "target"}.'),
+    pairs: Path | None = typer.Option(
+        None,
+        "--pairs",
+        help='JSON list of {"id", "source", "target"} (optional "prior", or "source_pose" and "target_pose").',
+    ),
+    prior: Path | None = typer.Option(
+        None,
+        "--prior",
+        help="Robot-pose prior: JSON with a 4x4 T_target_source (mm), or a result JSON of an earlier run.",
+    ),
+    source_pose: Path | None = typer.Option(
+        None, "--source-pose", help="The source view's pose file (view-<k>.pose.json: T_world_tcp, T_tcp_sensor)."
+    ),
+    target_pose: Path | None = typer.Option(
+        None, "--target-pose", help="The target view's pose file, with --source-pose."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     debug: bool = typer.Option(False, "--debug", help="Show tracebacks."),
     accuracy: bool = typer.Option(
@@ -190,7 +237,9 @@ def register_command(
 ):
     """Register SOURCE to TARGET (coarse -> ICP || NDT -> fusion) and print the transform that maps source to target."""
     try:
-        code = _main(source, target, out, config, archive, pairs, quiet, debug, accuracy)
+        code = _main(
+            source, target, out, config, archive, pairs, quiet, debug, accuracy, (prior, source_pose, target_pose)
+        )
     except _Fail as e:
         if debug:
             raise
@@ -207,10 +256,15 @@ def register_command(
         raise typer.Exit(code)
 
 
-def _main(source, target, out, config, archive, pairs, quiet, debug, accuracy=False) -> int:
+def _main(source, target, out, config, archive, pairs, quiet, debug, accuracy=False, priors=(None, None, None)) -> int:
     if pairs is not None:
         if source is not None or target is not None:
             raise _Fail("give either SOURCE TARGET or --pairs, not both", EXIT_USAGE)
+        if any(p is not None for p in priors):
+            raise _Fail(
+                'with --pairs a pair\'s prior goes in the pairs file ("prior" or "source_pose"/"target_pose")',
+                EXIT_USAGE,
+            )
         if out is None:
             raise _Fail("--pairs needs --out FILE.json", EXIT_USAGE)
         if archive is not None:
@@ -220,8 +274,9 @@ def _main(source, target, out, config, archive, pairs, quiet, debug, accuracy=Fa
         raise _Fail("give SOURCE and TARGET (or --pairs FILE.json)", EXIT_USAGE)
     settings = _settings(config, accuracy)
     inputs = _read_inputs(source, target)  # before loading models: a bad file fails in milliseconds
+    prior_T = _prior(*priors)
     models = _models(settings.pipeline)
-    result, src_pts, tgt_pts = _register_files(source, target, settings.pipeline, models, inputs)
+    result, src_pts, tgt_pts = _register_files(source, target, settings.pipeline, models, inputs, prior=prior_T)
     data = result.to_json()
     if out is not None:
         _write_json(out, data)
