@@ -433,14 +433,23 @@ def test_the_referee_keeps_the_channel_nearest_the_point_to_plane_minimum(views)
         assert _referee(source, target, T, channels, surface, check, config, disagreement, extent)[1] == {"ran": False}
 
 
-def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
+@pytest.fixture(scope="module")
+def noisy_views(views):
+    """The views with sigma 0.2 mm on both (the residual is ~0.3 of the ~0.8 mm point spacing, past
+    referee_adopt_noise_spacings), and two channels 0.012-0.018 mm off the truth: (noisy source, noisy target, icp,
+    ndt)."""
     source, target, T_gt = views
     rng = np.random.default_rng(5)
-    # sigma 0.2 mm on both views: the residual is ~0.3 of the ~0.8 mm point spacing, past referee_adopt_noise_spacings.
     noisy_target = target + rng.normal(0.0, 0.2, target.shape)
     noisy_source = source + rng.normal(0.0, 0.2, source.shape)
     icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
     ndt = _stage("ndt", se3.make_T(None, [0.0, 0.012, 0.0]) @ T_gt)
+    return noisy_source, noisy_target, icp, ndt
+
+
+def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views, noisy_views):
+    source, target, T_gt = views
+    noisy_source, noisy_target, icp, ndt = noisy_views
     better = min(metrics.gt_point_rmse_mm(source, s.T_target_source, T_gt) for s in (icp, ndt))
     config = FusionConfig(use_model=False, polish_min_points=1000, **ADOPTING_REFEREE)
     fused = fuse_transforms(noisy_source, noisy_target, icp, ndt, config)
@@ -456,13 +465,9 @@ def test_on_a_noisy_scan_the_referee_answers_with_its_own_minimum(views):
     assert metrics.gt_point_rmse_mm(source, off.T_target_source, T_gt) > adopted
 
 
-def test_normals_estimated_ahead_on_a_noisy_scan_leave_the_fusion_as_it_was(views):
+def test_normals_estimated_ahead_on_a_noisy_scan_leave_the_fusion_as_it_was(views, noisy_views):
     source, target, T_gt = views
-    rng = np.random.default_rng(5)
-    noisy_target = target + rng.normal(0.0, 0.2, target.shape)
-    noisy_source = source + rng.normal(0.0, 0.2, source.shape)
-    icp = _stage("icp", se3.make_T(se3.rot_z(0.003), [0.02, 0.0, 0.0]) @ T_gt)
-    ndt = _stage("ndt", se3.make_T(None, [0.0, 0.012, 0.0]) @ T_gt)
+    noisy_source, noisy_target, icp, ndt = noisy_views
     config = FusionConfig(use_model=False, polish_min_points=1000)
     ahead = residual_surface(noisy_target, config)
     assert prefetch_polish_normals(ahead, noisy_source, noisy_target, ndt.T_target_source, config)
