@@ -210,10 +210,14 @@ def test_a_robot_pose_prior_from_pose_files_or_a_prior_file_seeds_the_pair(tmp_p
          "source_pose": str(d / "view-1.pose.json"), "target_pose": str(d / "view-0.pose.json")},
         {"id": "no-pose", "source": str(src), "target": str(tgt),
          "source_pose": str(d / "view-9.pose.json"), "target_pose": str(d / "view-0.pose.json")},
+        {"id": "inline", "source": str(src), "target": str(tgt), "prior": se3.as_list(res.T_target_source)},
+        {"id": "not-rigid", "source": str(src), "target": str(tgt), "prior": [[2, 0, 0, 0], [0, 1, 0, 0],
+                                                                              [0, 0, 1, 0], [0, 0, 0, 1]]},
     ]))  # fmt: skip
     r = _invoke("--pairs", pairs, "--out", tmp_path / "rows.json", "--quiet")
     rows = {row["id"]: row for row in json.loads((tmp_path / "rows.json").read_text())}
-    assert r.exit_code == 1 and "T_target_source" in rows["posed"]
+    assert r.exit_code == 1 and "T_target_source" in rows["posed"] and "T_target_source" in rows["inline"]
+    assert "not a rigid transform" in rows["not-rigid"]["error"]
     assert "view-9.pose.json" in rows["no-pose"]["error"] and "no such pose file" in rows["no-pose"]["error"]
     # Bad prior input: one line naming the file; half a pose pair is a usage error.
     bad = tmp_path / "bad.json"

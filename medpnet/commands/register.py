@@ -178,11 +178,24 @@ def _run_pairs(pairs_path: Path, out: Path, settings, quiet: bool, debug: bool) 
             None if pair.get(key) is None else (Path(pair[key]) if Path(pair[key]).is_absolute() else base / pair[key])
         )
 
+    def prior_of(pair):
+        if isinstance(pair.get("prior"), list):  # the 4x4 matrix itself, inline
+            from registration import se3
+
+            try:
+                T = se3.from_list(pair["prior"])
+            except (ValueError, TypeError) as e:
+                raise _Fail(f"{pairs_path}: pair {pair['id']}: 'prior' is not a 4x4 matrix ({e})") from None
+            if not se3.is_rigid(T, 1e-5):
+                raise _Fail(f"{pairs_path}: pair {pair['id']}: 'prior' is not a rigid transform")
+            return T
+        return _prior(path(pair, "prior"), path(pair, "source_pose"), path(pair, "target_pose"))
+
     for pair in track(pairs, "registering", quiet=quiet):
         pid = str(pair["id"])
         src, tgt = path(pair, "source"), path(pair, "target")
         try:
-            prior = _prior(path(pair, "prior"), path(pair, "source_pose"), path(pair, "target_pose"))
+            prior = prior_of(pair)
             result, _, _ = _register_files(src, tgt, settings.pipeline, models, prior=prior)
         except _Fail as e:
             rows.append({"id": pid, "error": str(e)})
@@ -216,7 +229,8 @@ def register_command(
     pairs: Path | None = typer.Option(
         None,
         "--pairs",
-        help='JSON list of {"id", "source", "target"} (optional "prior", or "source_pose" and "target_pose").',
+        help='JSON list of {"id", "source", "target"} (optional "prior": a file or a 4x4 list, or "source_pose" and '
+        '"target_pose").',
     ),
     prior: Path | None = typer.Option(
         None,
