@@ -413,6 +413,11 @@ class SensorView(NamedTuple):
     stamp_ns: int
 
 
+def robot_prior(T_world_sensor_target: np.ndarray, T_world_sensor_source: np.ndarray) -> np.ndarray:
+    """The robot-pose prior T_target_source of a view pair: inv(T_world_sensor_target) T_world_sensor_source."""
+    return se3.invert(T_world_sensor_target) @ T_world_sensor_source
+
+
 @dataclass
 class SensorLog:
     """One scanned part: its views with robot poses, and where it came from."""
@@ -430,7 +435,7 @@ class SensorLog:
     def prior_T_target_source(self, k_target: int, k_source: int) -> np.ndarray:
         """The robot-pose prior of a view pair: inv(T_world_tcp_t T_tcp_sensor_t) (T_world_tcp_s T_tcp_sensor_s)."""
         t, s = self.views[k_target], self.views[k_source]
-        return se3.invert(t.T_world_tcp @ t.T_tcp_sensor) @ (s.T_world_tcp @ s.T_tcp_sensor)
+        return robot_prior(t.T_world_tcp @ t.T_tcp_sensor, s.T_world_tcp @ s.T_tcp_sensor)
 
     def truth_T_target_source(self, k_target: int, k_source: int) -> np.ndarray | None:
         """Ground truth of a view pair from the true sensor poses, where known."""

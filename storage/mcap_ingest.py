@@ -34,6 +34,7 @@ from storage.mcap_archive import (
     _scan,
     points_from_point_cloud,
     read_sensor_log,
+    robot_prior,
     write_sensor_log,
 )
 
@@ -72,6 +73,12 @@ def _matrix(d: dict, key: str, path: Path) -> np.ndarray:
     return T
 
 
+def prior_matrix(value, where: str | os.PathLike) -> np.ndarray:
+    """A robot-pose prior T_target_source from parsed JSON: the 4x4 list itself, or an object with
+    "T_target_source" (what `medpnet register --out` writes); InputError names `where` (its file, or a pairs entry)."""
+    return _matrix(value if isinstance(value, dict) else {"T_target_source": value}, "T_target_source", Path(where))
+
+
 def read_pose_file(path: str | os.PathLike) -> np.ndarray:
     """T_world_sensor (4x4, mm) of one view from its inbox pose file (`view-<k>.pose.json`: the robot's T_world_tcp
     and the hand-eye T_tcp_sensor); InputError names the file."""
@@ -92,7 +99,13 @@ def read_prior_file(path: str | os.PathLike) -> np.ndarray:
         raise InputError(path, "no such prior file") from None
     except (OSError, ValueError) as e:
         raise InputError(path, f"not a readable JSON file ({e})") from None
-    return _matrix(d if isinstance(d, dict) else {"T_target_source": d}, "T_target_source", path)
+    return prior_matrix(d, path)
+
+
+def read_pose_prior(source_pose: str | os.PathLike, target_pose: str | os.PathLike) -> np.ndarray:
+    """The robot-pose prior T_target_source of a view pair from the two views' inbox pose files, as the nightly flow
+    builds it from their sensor log (`SensorLog.prior_T_target_source`)."""
+    return robot_prior(read_pose_file(target_pose), read_pose_file(source_pose))
 
 
 def read_inbox_part(part_dir: str | os.PathLike) -> SensorLog:

@@ -42,9 +42,8 @@ def _read_inputs(source_path: Path, target_path: Path):
 def _prior(prior: Path | None, source_pose: Path | None, target_pose: Path | None):
     """The robot-pose prior T_target_source, or None: from a prior file, or from the two views' inbox pose files
     (inv(T_world_sensor_target) T_world_sensor_source, as the nightly flow builds it). A bad file: _Fail naming it."""
-    from registration import se3
     from storage.clouds import InputError
-    from storage.mcap_ingest import read_pose_file, read_prior_file
+    from storage.mcap_ingest import read_pose_prior, read_prior_file
 
     if prior is not None and (source_pose is not None or target_pose is not None):
         raise _Fail("give either --prior or --source-pose/--target-pose, not both", EXIT_USAGE)
@@ -54,7 +53,7 @@ def _prior(prior: Path | None, source_pose: Path | None, target_pose: Path | Non
         if prior is not None:
             return read_prior_file(prior)
         if source_pose is not None:
-            return se3.invert(read_pose_file(target_pose)) @ read_pose_file(source_pose)
+            return read_pose_prior(source_pose, target_pose)
     except InputError as e:
         raise _Fail(str(e)) from None
     return None
@@ -180,15 +179,13 @@ def _run_pairs(pairs_path: Path, out: Path, settings, quiet: bool, debug: bool) 
 
     def prior_of(pair):
         if isinstance(pair.get("prior"), list):  # the 4x4 matrix itself, inline
-            from registration import se3
+            from storage.clouds import InputError
+            from storage.mcap_ingest import prior_matrix
 
             try:
-                T = se3.from_list(pair["prior"])
-            except (ValueError, TypeError) as e:
-                raise _Fail(f"{pairs_path}: pair {pair['id']}: 'prior' is not a 4x4 matrix ({e})") from None
-            if not se3.is_rigid(T, 1e-5):
-                raise _Fail(f"{pairs_path}: pair {pair['id']}: 'prior' is not a rigid transform")
-            return T
+                return prior_matrix(pair["prior"], f"{pairs_path} (pair {pair['id']}, 'prior')")
+            except InputError as e:
+                raise _Fail(str(e)) from None
         return _prior(path(pair, "prior"), path(pair, "source_pose"), path(pair, "target_pose"))
 
     for pair in track(pairs, "registering", quiet=quiet):
