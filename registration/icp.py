@@ -237,6 +237,11 @@ class _PlaneGICP:
         return self._evaluate(T)
 
 
+def _robust_sigma(r: np.ndarray) -> float:
+    """The residuals' robust sigma: 1.4826 x median |r| (the standard deviation for Gaussian residuals)."""
+    return 1.4826 * float(np.median(np.abs(r)))
+
+
 def _robust_weights(name: str, r: np.ndarray, k: float) -> np.ndarray:
     """Open3D's kernels' IRLS weights: TukeyLoss, HuberLoss, L2Loss."""
     e = np.abs(r) / k
@@ -575,7 +580,7 @@ def polish_point_to_plane(
             if keep.sum() < 6:
                 return T
             p, y, n = source[keep], target[idx[keep]], n_idx[keep]
-            noise_mm = 1.4826 * float(np.median(np.abs(np.einsum("ij,ij->i", q[keep] - y, n))))
+            noise_mm = _robust_sigma(np.einsum("ij,ij->i", q[keep] - y, n))
             T_new = _point_to_plane_fixed(
                 p, y, n, T, gauss_newton_steps, robust, robust_floor_gates * gate * spacing_mm
             )
@@ -654,7 +659,7 @@ def _point_to_plane_fixed(
         r = np.einsum("ij,ij->i", q - (y - c), n)
         J = np.hstack([np.cross(q, n), n])
         if robust_sigmas > 0:
-            k = max(robust_sigmas * 1.4826 * float(np.median(np.abs(r))), robust_floor_mm, 1e-6)
+            k = max(robust_sigmas * _robust_sigma(r), robust_floor_mm, 1e-6)
             w = _robust_weights("tukey", r, k)
             if np.count_nonzero(w) < 6:
                 break
