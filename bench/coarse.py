@@ -26,7 +26,7 @@ from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
-from registration.coarse.model import load_coarse_model, shipped_weights_path
+from registration.coarse.model import DCP_HEAD, HeadConfig, load_coarse_model, shipped_weights_path
 from registration.coarse.stage import fine_score
 from registration.coarse.train import SPLIT_SEEDS
 from registration.preprocess import prepare
@@ -235,7 +235,15 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-NETWORKS = ("efficient_dcp", "dcp_v2", "efficient_dcp_2pass", "dcp_v2_2pass")
+# `_dcp_head` = the same weights through DCP's own head (every soft match, equal weights): the robust head's gain.
+NETWORKS = (
+    "efficient_dcp",
+    "dcp_v2",
+    "efficient_dcp_2pass",
+    "dcp_v2_2pass",
+    "efficient_dcp_dcp_head",
+    "dcp_v2_dcp_head",
+)
 
 
 def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_slow: int, progress=None) -> list[dict]:
@@ -247,7 +255,10 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
         for p in subset:
             if method in models:
                 iters = 2 if method.endswith("_2pass") else 1
-                T, s = _timed(lambda p=p, m=models[method], it=iters: m.predict(p.source, p.target, iterations=it))
+                head = DCP_HEAD if method.endswith("_dcp_head") else HeadConfig()
+                T, s = _timed(
+                    lambda p=p, m=models[method], it=iters, h=head: m.predict(p.source, p.target, iterations=it, head=h)
+                )
             elif method in ("fpfh_ransac", "fgr"):
                 cfg = FallbackConfig(method="ransac" if method == "fpfh_ransac" else "fgr")
                 r, s = _timed(lambda p=p, cfg=cfg: global_register(p.source, p.target, cfg))
@@ -284,7 +295,8 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     weights = shipped_weights_path().parent
     models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v2.pt")}
     models["efficient_dcp_2pass"] = models["efficient_dcp"]
-    models["dcp_v2_2pass"] = models["dcp_v2"]
+    models["dcp_v2_2pass"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
+    models["efficient_dcp_dcp_head"] = models["efficient_dcp"]
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
     # 160 SO(3) pairs: one miss is 0.6 %, so the 99.5 % target is at least resolvable to a miss or two.
     n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 160, 6000)
@@ -333,6 +345,8 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "rmse_r_dcp_v2_over_efficient": get("dcp_v2", "table1", "rmse_r") / get("efficient_dcp", "table1", "rmse_r"),
         "mae_r_dcp_v2_over_efficient": get("dcp_v2", "table1", "mae_r") / get("efficient_dcp", "table1", "mae_r"),
         "efficient_rmse_r_deg": get("efficient_dcp", "table1", "rmse_r"),
+        "efficient_rmse_r_dcp_head_over_robust_head": get("efficient_dcp_dcp_head", "table1", "rmse_r")
+        / get("efficient_dcp", "table1", "rmse_r"),
         "efficient_mae_r_deg": get("efficient_dcp", "table1", "mae_r"),
         "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= 2.2,
         "efficient_mae_r_target_met": get("efficient_dcp", "table1", "mae_r") <= 1.35,

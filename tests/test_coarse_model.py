@@ -6,7 +6,16 @@ import torch
 
 from registration import metrics, se3
 from registration.coarse import EfficientDCP, NetConfig, dot_product_attention, efficient_attention, load_coarse_model
-from registration.coarse.model import denormalise_T, normalise_pair, normalise_T, procrustes, save_coarse_model
+from registration.coarse.model import (
+    DCP_HEAD,
+    HeadConfig,
+    denormalise_T,
+    normalise_pair,
+    normalise_T,
+    procrustes,
+    robust_procrustes,
+    save_coarse_model,
+)
 from registration.coarse.train import DataConfig, TrainConfig, batch, dcp_loss, evaluate, pose_sample, train
 
 
@@ -56,6 +65,30 @@ def test_procrustes_recovers_an_exact_transform_and_never_reflects():
     assert np.abs(t.numpy() - ts).max() < 1e-9
     R_ref, _ = procrustes(torch.tensor(x), torch.tensor(x * [1.0, 1.0, -1.0]))  # a mirror image
     assert np.allclose(torch.det(R_ref).numpy(), 1.0)
+
+
+def test_the_robust_head_ignores_unconfident_and_outlying_matches():
+    # A partial view's points without a partner get a soft match somewhere inside the other cloud: here 30 % of the
+    # matches are such junk, most flagged by low pointer confidence and 5 % confidently wrong.
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(1, 200, 3))
+    R_gt, t_gt = se3.random_rotation_uniform(rng), rng.normal(size=3)
+    y = x @ R_gt.T + t_gt
+    junk = rng.choice(200, 60, replace=False)
+    y[0, junk] = rng.normal(size=(60, 3))
+    confidence = np.full((1, 200), 0.9)
+    confidence[0, junk[10:]] = 0.1  # 50 of the junk matches are unconfident, 10 are not
+    args = torch.tensor(x), torch.tensor(y), torch.tensor(confidence)
+    R_plain, _ = procrustes(*args[:2])
+    R_keep, _ = robust_procrustes(*args, HeadConfig(keep=0.5, irls=0))
+    R_rob, t_rob = robust_procrustes(*args, HeadConfig(keep=0.5, irls=5))
+    err = [metrics.rotation_error_deg(se3.make_T(R[0].numpy(), np.zeros(3)), se3.make_T(R_gt, np.zeros(3)))
+           for R in (R_plain, R_keep, R_rob)]  # fmt: skip
+    assert err[0] > 5.0 and err[2] < 0.5 * err[1] and err[2] < 0.5, err
+    assert np.abs(t_rob[0].numpy() - t_gt).max() < 0.05
+    # DCP's head is the plain fit: keep all, no re-weighting.
+    R_dcp, _ = robust_procrustes(*args, DCP_HEAD)
+    assert torch.allclose(R_dcp, R_plain, atol=1e-9)
 
 
 def test_procrustes_backward_is_finite_on_degenerate_correspondences():
@@ -159,6 +192,19 @@ def test_shipped_weights_load_and_beat_identity_on_generated_pairs():
         err_net.append(metrics.rotation_error_deg(T, pair.T_target_source))
         err_id.append(metrics.rotation_error_deg(np.eye(4), pair.T_target_source))
     assert np.mean(err_net) < 0.5 * np.mean(err_id), (err_net, err_id)
+
+
+def test_the_robust_head_beats_dcps_head_with_the_shipped_weights():
+    from registration.synthetic import make_pair
+
+    model = load_coarse_model()
+    err = {"dcp": [], "robust": []}
+    for seed in range(8):  # validation split pairs, like the ones the head's parameters were chosen on
+        pair = make_pair(2_000_600 + seed, n_points=3000, noise_mm=0.1, rotation="per_axis")
+        for name, head in (("dcp", DCP_HEAD), ("robust", HeadConfig())):
+            T = model.predict(pair.source, pair.target, head=head)
+            err[name].append(metrics.rotation_error_deg(T, pair.T_target_source))
+    assert np.mean(err["robust"]) < 0.85 * np.mean(err["dcp"]), err
 
 
 def test_predict_from_a_start_pose_is_the_network_on_the_posed_source():

@@ -19,6 +19,9 @@ def train_coarse(
     batch_size: int = typer.Option(4, help="Pairs per step."),
     train_pairs: int = typer.Option(1000, help="Generated base pairs (train split), re-posed every step."),
     seed: int = typer.Option(0, help="Seed for data, init and sampling."),
+    init: Path = typer.Option(None, "--init", help="Fine-tune: start from these weights (its network config)."),
+    lr: float = typer.Option(1e-3, help="Peak learning rate (cosine to lr-min over the budget)."),
+    lr_min: float = typer.Option(2e-5, help="Final learning rate."),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
     log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
@@ -40,6 +43,9 @@ def train_coarse(
         train_pairs=train_pairs,
         seed=seed,
         threads=threads,
+        init_weights=str(init) if init else None,
+        lr=lr,
+        lr_min=lr_min,
     )
 
     def log(rec: dict) -> None:

@@ -2,7 +2,15 @@
 
 from registration.coarse.attention import dot_product_attention, efficient_attention
 from registration.coarse.fallback import FallbackConfig, global_register
-from registration.coarse.model import CoarseModel, EfficientDCP, NetConfig, load_coarse_model, save_coarse_model
+from registration.coarse.model import (
+    DCP_HEAD,
+    CoarseModel,
+    EfficientDCP,
+    HeadConfig,
+    NetConfig,
+    load_coarse_model,
+    save_coarse_model,
+)
 from registration.coarse.stage import CoarseConfig, coarse_align
 
 __all__ = [
@@ -11,6 +19,8 @@ __all__ = [
     "coarse_align",
     "global_register",
     "CoarseModel",
+    "DCP_HEAD",
+    "HeadConfig",
     "EfficientDCP",
     "NetConfig",
     "dot_product_attention",

@@ -202,6 +202,41 @@ def procrustes(src: torch.Tensor, dst: torch.Tensor, weights: torch.Tensor | Non
     return R.to(dtype), t.to(dtype)
 
 
+class HeadConfig(Config):
+    """How the pointer becomes a pose at inference. DCP's head (`DCP_HEAD`) fits every source point's soft match
+    with equal weight; on partial scans the points without a partner in the other view pull the fit, which was
+    the larger part of the network's rotation error. The robust head sharpens the pointer, keeps the source
+    points whose match is most confident and re-weights them by their residual (Cauchy IRLS).
+
+    Measured on 50 validation pairs (table 1 protocol, shipped weights): RMSE(R) 7.33 -> 4.80 deg, MAE(R)
+    4.57 -> 2.74 deg, for ~5 % more time. The parameters were chosen on those validation pairs, not the test split.
+    """
+
+    temperature: float = Field(0.5, gt=0, description="softmax temperature of the pointer (1 = as trained)")
+    keep: float = Field(0.5, gt=0, le=1, description="fraction of source points kept, by pointer confidence")
+    irls: int = Field(5, ge=0, description="Cauchy re-weighting passes on the kept points' residuals")
+
+
+DCP_HEAD = HeadConfig(temperature=1.0, keep=1.0, irls=0)
+
+
+def robust_procrustes(src: torch.Tensor, corr: torch.Tensor, confidence: torch.Tensor, head: HeadConfig):
+    """Procrustes on the most confident `head.keep` of the (B, N, 3) matches, then Cauchy IRLS on the residuals.
+
+    The Cauchy scale is the kept residuals' median, so it follows the network's own precision on the pair.
+    """
+    k = max(3, round(head.keep * src.shape[1]))
+    threshold = confidence.topk(min(k, src.shape[1]), dim=1).values[:, -1:]
+    keep = (confidence >= threshold).double()
+    R, t = procrustes(src, corr, keep)
+    for _ in range(head.irls):
+        r = (src.double() @ R.double().transpose(1, 2) + t.double()[:, None] - corr.double()).norm(dim=-1)
+        big = torch.where(keep > 0, r, torch.full_like(r, float("inf")))
+        scale = big.kthvalue(max(1, (k + 1) // 2), dim=1, keepdim=True).values.clamp_min(1e-9)
+        R, t = procrustes(src, corr, keep / (1.0 + (r / scale) ** 2))
+    return R, t
+
+
 class EfficientDCP(nn.Module):
     """DCP-v2 with a switchable attention kernel; forward(src, tgt) gives R, t (tgt ~ R src + t) and the pointer."""
 
@@ -211,15 +246,23 @@ class EfficientDCP(nn.Module):
         self.embed = DGCNN(self.cfg)
         self.block = TransformerBlock(self.cfg)
 
-    def forward(self, src: torch.Tensor, tgt: torch.Tensor):
-        """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M)."""
+    def forward(self, src: torch.Tensor, tgt: torch.Tensor, head: HeadConfig | None = None):
+        """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M).
+
+        `head` None is DCP's head (what training differentiates); a HeadConfig is the inference head.
+        """
         e_src = self.embed(src).transpose(1, 2)  # (B, N, D)
         e_tgt = self.embed(tgt).transpose(1, 2)
         # Each cloud's embedding, conditioned on the other, added as a residual (DCP-v2).
         e_src, e_tgt = e_src + self.block(e_tgt, e_src), e_tgt + self.block(e_src, e_tgt)
-        scores = torch.softmax(e_src @ e_tgt.transpose(1, 2) / e_src.shape[-1] ** 0.5, dim=-1)
-        corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
-        R, t = procrustes(src.transpose(1, 2), corr)
+        logits = e_src @ e_tgt.transpose(1, 2) / e_src.shape[-1] ** 0.5
+        if head is None:
+            scores = torch.softmax(logits, dim=-1)
+            corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
+            R, t = procrustes(src.transpose(1, 2), corr)
+            return R, t, scores
+        scores = torch.softmax(logits / head.temperature, dim=-1)
+        R, t = robust_procrustes(src.transpose(1, 2), scores @ tgt.transpose(1, 2), scores.max(dim=-1).values, head)
         return R, t, scores
 
 
@@ -300,10 +343,12 @@ class CoarseModel:
         seed: int = 0,
         threads: int | None = 1,
         T_init: np.ndarray | None = None,
+        head: HeadConfig | None = None,
     ) -> np.ndarray:
         """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source.
 
         `T_init` poses the source before the first pass (the network then predicts the rest of the way).
+        `head` None is the robust inference head (`HeadConfig()`); `DCP_HEAD` is DCP's own.
 
         One torch thread by default: on shared cores two OpenMP threads spin-waiting were measured 30x slower.
         """
@@ -316,7 +361,7 @@ class CoarseModel:
         for _ in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
             with torch.no_grad(), torch_threads(threads):
-                R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n))
+                R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n), head or HeadConfig())
             T_step = denormalise_T(se3.make_T(R[0].double().numpy(), t[0].double().numpy()), frame)
             T = se3.compose(T_step, T)
         return T

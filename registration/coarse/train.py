@@ -64,6 +64,9 @@ class TrainConfig(Config):
     val_every: int = Field(200, ge=1)
     checkpoint_every: int = Field(50, ge=1)
     seed: int = 0
+    init_weights: str | None = Field(
+        None, description="start from these weights (.pt of save_coarse_model) instead of a fresh init: a fine-tune"
+    )
     threads: int = Field(0, ge=0, description="torch threads; 0 = torch's default")
 
 
@@ -208,6 +211,13 @@ def train(
     val = [pose_sample(a, t, cfg.data, cfg.n_points, val_rng) for a, t in val_pool]
 
     net = EfficientDCP(cfg.net)
+    if cfg.init_weights:
+        from registration.coarse.model import load_coarse_model
+
+        init = load_coarse_model(cfg.init_weights).net
+        if init.cfg != cfg.net:
+            raise ValueError(f"{cfg.init_weights}: its network {init.cfg} is not this run's {cfg.net}")
+        net.load_state_dict(init.state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1])
     state = {"step": 0, "elapsed": 0.0, "best": None, "history": []}
