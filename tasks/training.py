@@ -102,7 +102,7 @@ def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_na
     import tempfile
     from pathlib import Path
 
-    from registration.coarse.model import load_coarse_model
+    from registration.coarse.model import HeadConfig, load_coarse_model
     from registration.coarse.train import TrainConfig, evaluate, make_pool, pose_sample, train
     from storage.models import ModelRegistry
 
@@ -119,7 +119,11 @@ def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_na
         rng = np.random.default_rng([cfg.seed, 99])
         n = int(champion.metadata.get("n_points", cfg.n_points))
         val = [pose_sample(a, t, cfg.data, n, rng) for a, t in val_pool]
-        scores = {"challenger": evaluate(challenger.net, val), "champion": evaluate(champion.net, val)}
+        # Scored through the head inference uses, so the promotion follows what the coarse stage will get.
+        scores = {
+            "challenger": evaluate(challenger.net, val, head=HeadConfig()),
+            "champion": evaluate(champion.net, val, head=HeadConfig()),
+        }
         better = scores["challenger"]["mean_rot_err_deg"] < scores["champion"]["mean_rot_err_deg"]
         version = registry.register("coarse", weights, {**meta, "parent": champion_version, "held_out": scores})
     if better:

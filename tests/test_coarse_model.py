@@ -218,3 +218,20 @@ def test_predict_from_a_start_pose_is_the_network_on_the_posed_source():
     a = model.predict(p.source, p.target, T_init=T0)
     b = model.predict(se3.apply(T0, p.source), p.target) @ T0
     np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_the_retraining_task_registers_a_challenger_and_keeps_the_better_champion(tmp_path):
+    # The monthly train-coarse flow's task, without Ray: a 2-step challenger against the shipped champion, both
+    # scored through the inference head on the same held-out poses; the worse one is registered, not promoted.
+    from storage.models import SHIPPED_VERSION, ModelRegistry
+    from tasks.training import fit_coarse_task
+
+    cfg = TrainConfig(net=NetConfig(**TINY), name="edcp-tiny", n_points=32, batch_size=2, steps=2, val_every=2,
+                      train_pairs=2, val_pairs=3, data=DataConfig(points_per_view=600))  # fmt: skip
+    report = fit_coarse_task.fn(cfg.model_dump(mode="json"), str(tmp_path / "work"), str(tmp_path / "models"))
+    ch, cp = report["scores"]["challenger"], report["scores"]["champion"]
+    assert report["champion_before"] == SHIPPED_VERSION and report["version"] == "v1"
+    assert cp["mean_rot_err_deg"] < ch["mean_rot_err_deg"] and report["promoted"] is False
+    registry = ModelRegistry(tmp_path / "models")
+    assert registry.champion("coarse")[0] == SHIPPED_VERSION
+    assert registry.get("coarse", "v1").metadata["held_out"]["champion"] == cp

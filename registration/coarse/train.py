@@ -22,7 +22,14 @@ import torch
 from pydantic import Field
 
 from registration import metrics, se3
-from registration.coarse.model import EfficientDCP, NetConfig, normalise_pair, normalise_T, save_coarse_model
+from registration.coarse.model import (
+    EfficientDCP,
+    HeadConfig,
+    NetConfig,
+    normalise_pair,
+    normalise_T,
+    save_coarse_model,
+)
 from registration.config import Config
 
 SPLIT_SEEDS = {"train": 1_000_000, "val": 2_000_000, "test": 3_000_000}
@@ -165,14 +172,17 @@ def lr_at(cfg: TrainConfig, progress: float, step: int) -> float:
     return cfg.lr_min + 0.5 * (cfg.lr - cfg.lr_min) * (1 + math.cos(math.pi * min(progress, 1.0)))
 
 
-def evaluate(net: EfficientDCP, val: list, batch_size: int = 8) -> dict:
-    """Table 1 metrics (deg, unit-sphere translation) and mean geodesic error on fixed validation samples."""
+def evaluate(net: EfficientDCP, val: list, batch_size: int = 8, head: HeadConfig | None = None) -> dict:
+    """Table 1 metrics (deg, unit-sphere translation) and mean geodesic error on fixed validation samples.
+
+    `head` None is DCP's head (what training differentiates, and selects checkpoints by); a HeadConfig scores the
+    net as inference runs it."""
     net.eval()
     est, gt = [], []
     with torch.no_grad():
         for i in range(0, len(val), batch_size):
             src, tgt, R_gt, t_gt = batch(val[i : i + batch_size])
-            R, t, _ = net(src, tgt)
+            R, t, _ = net(src, tgt, head)
             est += [se3.make_T(r, v) for r, v in zip(R.double().numpy(), t.double().numpy(), strict=True)]
             gt += [se3.make_T(r, v) for r, v in zip(R_gt.double().numpy(), t_gt.double().numpy(), strict=True)]
     net.train()
