@@ -180,6 +180,25 @@ def test_training_loop_checkpoints_resumes_and_writes_weights(tmp_path):
     assert model.metadata["n_points"] == 32 and model.metadata["val_best"]["step"] in (2, 3, 4, 5)
 
 
+def test_a_fine_tune_starts_from_the_given_weights_and_refuses_another_network(tmp_path):
+    rng = np.random.default_rng(4)
+    pool = [(p * 30.0, p * 30.0) for p in (_shape(rng, 80) for _ in range(3))]
+    cfg = TrainConfig(net=NetConfig(**TINY), name="edcp-tiny", n_points=32, batch_size=2, steps=2, val_every=2)
+    train(cfg, tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
+    start = load_coarse_model(tmp_path / "w" / "edcp-tiny.pt").net.state_dict()
+    # lr ~0: the fine-tuned net is its starting point (fp16 on disk), not a fresh init.
+    tune = cfg.model_copy(update={"name": "edcp-tune", "init_weights": str(tmp_path / "w" / "edcp-tiny.pt"),
+                                  "lr": 1e-12, "lr_min": 0.0, "warmup_steps": 0})  # fmt: skip
+    train(tune, tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
+    tuned = load_coarse_model(tmp_path / "w" / "edcp-tune.pt").net.state_dict()
+    assert all(torch.allclose(tuned[k], start[k], atol=1e-3) for k in start)
+    fresh = EfficientDCP(NetConfig(**TINY)).state_dict()
+    assert not all(torch.allclose(fresh[k], start[k], atol=1e-3) for k in start)
+    wider = tune.model_copy(update={"name": "edcp-wider", "net": NetConfig(**{**TINY, "emb_dims": 64})})
+    with pytest.raises(ValueError, match="edcp-tiny.pt: its network"):
+        train(wider, tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
+
+
 def test_shipped_weights_load_and_beat_identity_on_generated_pairs():
     from registration.synthetic import make_pair
 
