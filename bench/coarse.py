@@ -217,6 +217,11 @@ def _pipeline_with_prior(pairs: list, pipeline: tuple, progress=None) -> dict:
         "misses": int(wrong.sum()),
         "misses_flagged": int((wrong & flags).sum()),
         "unflagged_over_0_1_mm": int(((gt > 0.1) & ~flags).sum()),
+        # Which pairs: a silent 0.1 mm result is the one a nightly run would archive unnoticed.
+        "unflagged_over_0_1_mm_detail": [
+            {"pair": int(k), "family": pairs[k].family, "gt_rmse_mm": float(gt[k]), "rot_err_deg": float(rot[k])}
+            for k in np.flatnonzero((gt > 0.1) & ~flags)
+        ],
     })  # fmt: skip
     return row
 

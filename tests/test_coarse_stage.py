@@ -265,7 +265,10 @@ def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
     p = make_pair(TEST_SEED + 10_045, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert r.extra["timings"]["stalled_refines"] >= 1
-    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0 and not r.extra["ambiguous"]
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0
+    # Ranked: no "could not be ranked". The weak-rotation check, a separate one, sits at its threshold on this flat
+    # cover: a 10 deg turn moved the fit by 0.84 voxels (threshold 0.9) on one machine and unflagged it on another.
+    assert "could not be ranked" not in (r.extra["ambiguous"] or "")
     # Without the refinement the stalled pose is ranked by its fine fitness and flagged (the fine stage takes it
     # from 5 deg); at converged_dense_ratio 0.7 as well, the flip came back unflagged.
     stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
