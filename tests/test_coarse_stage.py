@@ -280,14 +280,15 @@ def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
 
 def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
     # `bench coarse`'s uniform-SO(3) pair 19 at the scanner's density (a pump body, 200k points a view): the network,
-    # RANSAC and the principal frames all verify to poses 70 deg or more off, and the pick puts 7 % of the source in
-    # the target's free space. The network run again from the source's quarter turns lands one start within its
-    # 60 deg training range: that pose verifies best by far, unflagged, and it is the truth.
+    # RANSAC and the principal frames all verify to poses outside the fine stage's basin (the network's 21 deg off
+    # with the robust head, 76 with DCP's), and the pick puts 5-7 % of the source in the target's free space. The
+    # network run again from the source's quarter turns lands one start within its 60 deg training range: that pose
+    # verifies best by far, unflagged, and it is the truth.
     from bench.coarse import TEST_SEED
 
     p = make_pair(TEST_SEED + 10_019, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
     off = coarse_align(p.source, p.target, CoarseConfig(rescue_passes=0))
-    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 45.0
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 10.0
     assert off.extra["visibility_violation"] > LIMIT and "rescue" not in off.extra["timings"]
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert "rescue" in r.extra["timings"] and r.extra["chosen"].startswith("network@q")
