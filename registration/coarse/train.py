@@ -26,6 +26,7 @@ from registration.coarse.model import (
     EfficientDCP,
     HeadConfig,
     NetConfig,
+    load_coarse_model,
     normalise_pair,
     normalise_T,
     save_coarse_model,
@@ -222,8 +223,6 @@ def train(
 
     net = EfficientDCP(cfg.net)
     if cfg.init_weights:
-        from registration.coarse.model import load_coarse_model
-
         init = load_coarse_model(cfg.init_weights).net
         if init.cfg != cfg.net:
             raise ValueError(f"{cfg.init_weights}: its network {init.cfg} is not this run's {cfg.net}")
