@@ -256,13 +256,10 @@ class EfficientDCP(nn.Module):
         # Each cloud's embedding, conditioned on the other, added as a residual (DCP-v2).
         e_src, e_tgt = e_src + self.block(e_tgt, e_src), e_tgt + self.block(e_src, e_tgt)
         logits = e_src @ e_tgt.transpose(1, 2) / e_src.shape[-1] ** 0.5
-        if head is None:
-            scores = torch.softmax(logits, dim=-1)
-            corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
-            R, t = procrustes(src.transpose(1, 2), corr)
-            return R, t, scores
+        head = head or DCP_HEAD
         scores = torch.softmax(logits / head.temperature, dim=-1)
-        R, t = robust_procrustes(src.transpose(1, 2), scores @ tgt.transpose(1, 2), scores.max(dim=-1).values, head)
+        corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
+        R, t = robust_procrustes(src.transpose(1, 2), corr, scores.max(dim=-1).values, head)
         return R, t, scores
 
 
