@@ -131,22 +131,25 @@ def test_normalisation_maps_the_transform_back_to_mm_exactly():
         assert np.allclose(denormalise_T(T_n, frame), T, atol=1e-9)
 
 
-def test_a_tiny_model_overfits_a_few_pairs():
+@pytest.mark.parametrize("head", [None, HeadConfig()], ids=["dcp_head", "robust_head"])
+def test_a_tiny_model_overfits_a_few_pairs(head):
+    # Through the robust head too (`TrainConfig.train_head`): its top-k mask and IRLS weights are constants to
+    # the gradient, and what is left must still train the matches.
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     data = DataConfig(scale_range=(1.0, 1.0), max_rotation_deg=45.0)
     samples = [pose_sample(p, p.copy(), data, 48, rng) for p in (_shape(rng, 48), _shape(rng, 48))]
     src, tgt, R_gt, t_gt = batch(samples)
     net = EfficientDCP(NetConfig(**TINY))
-    before = evaluate(net, samples)["mean_rot_err_deg"]
+    before = evaluate(net, samples, head=head)["mean_rot_err_deg"]
     opt = torch.optim.Adam(net.parameters(), 3e-3)
     for _ in range(80):
-        R, t, scores = net(src, tgt)
+        R, t, scores = net(src, tgt, head)
         loss, _ = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, 0.5, 0.05)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    after = evaluate(net, samples)["mean_rot_err_deg"]
+    after = evaluate(net, samples, head=head)["mean_rot_err_deg"]
     assert before > 10.0 and after < 2.0, (before, after)
 
 
@@ -254,3 +257,22 @@ def test_the_retraining_task_registers_a_challenger_and_keeps_the_better_champio
     registry = ModelRegistry(tmp_path / "models")
     assert registry.champion("coarse")[0] == SHIPPED_VERSION
     assert registry.get("coarse", "v1").metadata["held_out"]["champion"] == cp
+
+
+def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_one(tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from medpnet.cli import app
+
+    args = ["train", "coarse", "--steps", "2", "--train-pairs", "2", "--n-points", "32", "--threads", "1", "--quiet"]
+    args += ["--out", str(tmp_path / "w"), "--work-dir", str(tmp_path / "work"), "--name", "edcp-cli"]
+    res = CliRunner().invoke(app, [*args, "--train-head", "robust"])
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.stdout[res.stdout.index("{") :])
+    model = load_coarse_model(out["weights"])
+    assert out["steps"] == 2 and model.version == out["version"]
+    assert model.metadata["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
+    bad = CliRunner().invoke(app, [*args, "--train-head", "soft"])
+    assert bad.exit_code != 0 and "--train-head must be dcp or robust" in bad.output

@@ -22,6 +22,9 @@ def train_coarse(
     init: Path = typer.Option(None, "--init", help="Fine-tune: start from these weights (its network config)."),
     lr: float = typer.Option(1e-3, help="Peak learning rate (cosine to lr-min over the budget)."),
     lr_min: float = typer.Option(2e-5, help="Final learning rate."),
+    train_head: str = typer.Option(
+        "dcp", "--train-head", help="Head the loss goes through: dcp (DCP's) or robust (the inference head)."
+    ),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
     log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
@@ -29,10 +32,13 @@ def train_coarse(
 ):
     """Train the coarse network on generated die-cast pairs (table 1 protocol); resumes from its checkpoint."""
     from medpnet.progress import bar
+    from registration.coarse.model import HeadConfig
     from registration.coarse.train import TrainConfig, train
 
     if attention not in ("efficient", "dot"):
         raise typer.BadParameter(f"--attention must be efficient or dot, got {attention!r}")
+    if train_head not in ("dcp", "robust"):
+        raise typer.BadParameter(f"--train-head must be dcp or robust, got {train_head!r}")
     cfg = TrainConfig(
         net=TrainConfig().net.model_copy(update={"attention": attention}),
         name=name or ("edcp-v2" if attention == "efficient" else "dcpv2-v2"),
@@ -46,6 +52,7 @@ def train_coarse(
         init_weights=str(init) if init else None,
         lr=lr,
         lr_min=lr_min,
+        train_head=HeadConfig() if train_head == "robust" else None,
     )
 
     def log(rec: dict) -> None:

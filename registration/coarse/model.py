@@ -230,10 +230,14 @@ def robust_procrustes(src: torch.Tensor, corr: torch.Tensor, confidence: torch.T
     keep = (confidence >= threshold).double()
     R, t = procrustes(src, corr, keep)
     for _ in range(head.irls):
-        r = (src.double() @ R.double().transpose(1, 2) + t.double()[:, None] - corr.double()).norm(dim=-1)
-        big = torch.where(keep > 0, r, torch.full_like(r, float("inf")))
-        scale = big.kthvalue(max(1, (k + 1) // 2), dim=1, keepdim=True).values.clamp_min(1e-9)
-        R, t = procrustes(src, corr, keep / (1.0 + (r / scale) ** 2))
+        # The weights are constants to the gradient (as IRLS is usually differentiated): trained through this head,
+        # the net learns better matches, not how to move a pass's weights.
+        with torch.no_grad():
+            r = (src.double() @ R.double().transpose(1, 2) + t.double()[:, None] - corr.double()).norm(dim=-1)
+            big = torch.where(keep > 0, r, torch.full_like(r, float("inf")))
+            scale = big.kthvalue(max(1, (k + 1) // 2), dim=1, keepdim=True).values.clamp_min(1e-9)
+            w = keep / (1.0 + (r / scale) ** 2)
+        R, t = procrustes(src, corr, w)
     return R, t
 
 
@@ -249,7 +253,8 @@ class EfficientDCP(nn.Module):
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, head: HeadConfig | None = None):
         """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M).
 
-        `head` None is DCP's head (what training differentiates); a HeadConfig is the inference head.
+        `head` None is DCP's head (what the shipped weights were trained through); a HeadConfig is the inference
+        head, which training can also differentiate (`TrainConfig.train_head`).
         """
         e_src = self.embed(src).transpose(1, 2)  # (B, N, D)
         e_tgt = self.embed(tgt).transpose(1, 2)

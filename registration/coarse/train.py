@@ -75,6 +75,10 @@ class TrainConfig(Config):
     init_weights: str | None = Field(
         None, description="start from these weights (.pt of save_coarse_model) instead of a fresh init: a fine-tune"
     )
+    train_head: HeadConfig | None = Field(
+        None,
+        description="the head the loss is differentiated through and checkpoints are chosen by; None = DCP's head",
+    )
     threads: int = Field(0, ge=0, description="torch threads; 0 = torch's default")
 
 
@@ -263,7 +267,7 @@ def train(
             g["lr"] = lr_at(cfg, max(step / cfg.steps, state["elapsed"] / budget), step)
         picks = rng.integers(len(train_pool), size=cfg.batch_size)
         src, tgt, R_gt, t_gt = batch([pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng) for i in picks])
-        R, t, scores = net(src, tgt)
+        R, t, scores = net(src, tgt, cfg.train_head)
         loss, parts = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, cfg.corr_weight, cfg.corr_radius)
         opt.zero_grad()
         loss.backward()
@@ -275,7 +279,7 @@ def train(
             progress(1)
         done = state["step"] >= cfg.steps or state["elapsed"] >= budget
         if state["step"] % cfg.val_every == 0 or done:
-            m = evaluate(net, val)
+            m = evaluate(net, val, head=cfg.train_head)
             rec = {"step": state["step"], "elapsed_s": round(state["elapsed"], 1), "loss": loss.item(), **parts, **m}
             state["history"].append(rec)
             if state["best"] is None or m["rmse_r"] < state["best"]["rmse_r"]:
