@@ -130,6 +130,11 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, f
         "pairs": len(pairs),
         "median_rot_err_deg": float(np.median(rot)),
         "within_10deg": float(np.mean(np.array(rot) < 10.0)),
+        # Where the error is: pump bodies turn about their bore with little to tell the turn by.
+        "mean_rot_err_deg_by_family": {
+            f: float(np.mean([r for r, p in zip(rot, pairs, strict=True) if p.family == f]))
+            for f in sorted({p.family for p in pairs})
+        },
     }
     if flags is not None:
         row.update(_failure_analysis(rot, pairs, T_est, flags))

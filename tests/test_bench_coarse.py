@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from bench.coarse import _pairs, _pipeline, _pipeline_on_misses, _pipeline_with_prior
+import numpy as np
+
+from bench.coarse import _pairs, _pipeline, _pipeline_on_misses, _pipeline_with_prior, _row
+from registration import se3
 
 
 def test_pipeline_on_misses_registers_each_listed_pair_and_counts_the_wrong_and_the_unflagged():
@@ -27,3 +30,15 @@ def test_pipeline_with_prior_registers_every_pair_from_its_robot_pose():
     # Both uniform-SO(3) pairs registered from the robot pose: recall counts rotation <= 1 deg and GT <= 1 mm.
     assert row["recall"] == 1.0 and row["misses"] == 0 and row["within_10deg"] == 1.0
     assert row["gt_rmse_median_mm"] < 0.1 and row["unflagged_over_0_1_mm"] == 0
+
+
+def test_a_table_row_breaks_the_rotation_error_down_by_part_family():
+    pairs = _pairs(3, "per_axis", 2_000, 0, light=True)
+    off = se3.make_T(se3.rotation_about_axis(np.array([0.0, 0.0, 1.0]), 5.0), np.zeros(3))
+    T_est = [pairs[0].T_target_source, off @ pairs[1].T_target_source, pairs[2].T_target_source]
+    row = _row("efficient_dcp", "table1", T_est, pairs, [0.1, 0.1, 0.1])
+    by = row["mean_rot_err_deg_by_family"]
+    assert set(by) == {p.family for p in pairs}
+    for f, err in by.items():
+        errs = [5.0 if i == 1 else 0.0 for i, p in enumerate(pairs) if p.family == f]
+        assert abs(err - np.mean(errs)) < 1e-6, (f, err)
