@@ -116,13 +116,17 @@ def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_na
         champion = load_coarse_model(champion_path)
         # The same fixed held-out poses for both (the val split: parts never seen in training).
         val_pool = make_pool("val", cfg.val_pairs, cfg.data, Path(work_dir) / "pools", seed=cfg.seed)
-        rng = np.random.default_rng([cfg.seed, 99])
-        n = int(champion.metadata.get("n_points", cfg.n_points))
-        val = [pose_sample(a, t, cfg.data, n, rng) for a, t in val_pool]
+
+        def held_out(model) -> list:
+            # The same poses for both, each model at the point count it was trained at (and infers at).
+            pose_rng, points_rng = np.random.default_rng([cfg.seed, 99]), np.random.default_rng([cfg.seed, 98])
+            n = int(model.metadata.get("n_points", cfg.n_points))
+            return [pose_sample(a, t, cfg.data, n, pose_rng, points_rng) for a, t in val_pool]
+
         # Scored through the head inference uses, so the promotion follows what the coarse stage will get.
         scores = {
-            "challenger": evaluate(challenger.net, val, head=HeadConfig()),
-            "champion": evaluate(champion.net, val, head=HeadConfig()),
+            "challenger": evaluate(challenger.net, held_out(challenger), head=HeadConfig()),
+            "champion": evaluate(champion.net, held_out(champion), head=HeadConfig()),
         }
         better = scores["challenger"]["mean_rot_err_deg"] < scores["champion"]["mean_rot_err_deg"]
         version = registry.register("coarse", weights, {**meta, "parent": champion_version, "held_out": scores})

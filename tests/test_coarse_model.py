@@ -193,7 +193,9 @@ def test_a_fine_tune_starts_from_the_given_weights_and_refuses_another_network(t
     tune = cfg.model_copy(update={"name": "edcp-tune", "init_weights": str(tmp_path / "w" / "edcp-tiny.pt"),
                                   "lr": 1e-12, "lr_min": 0.0, "warmup_steps": 0})  # fmt: skip
     train(tune, tmp_path / "w", tmp_path / "work", pools=(pool, pool[:2]))
-    tuned = load_coarse_model(tmp_path / "w" / "edcp-tune.pt").net.state_dict()
+    tuned_model = load_coarse_model(tmp_path / "w" / "edcp-tune.pt")
+    assert tuned_model.metadata["init_version"] == load_coarse_model(tmp_path / "w" / "edcp-tiny.pt").version
+    tuned = tuned_model.net.state_dict()
     assert all(torch.allclose(tuned[k], start[k], atol=1e-3) for k in start)
     fresh = EfficientDCP(NetConfig(**TINY)).state_dict()
     assert not all(torch.allclose(fresh[k], start[k], atol=1e-3) for k in start)
@@ -276,3 +278,15 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     assert model.metadata["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
     bad = CliRunner().invoke(app, [*args, "--train-head", "soft"])
     assert bad.exit_code != 0 and "--train-head must be dcp or robust" in bad.output
+
+
+def test_a_pose_can_be_sampled_at_two_point_counts():
+    rng = np.random.default_rng(5)
+    p = _shape(rng, 200) * 30.0
+
+    def draw(n):
+        return pose_sample(p, p.copy(), DataConfig(), n, np.random.default_rng(1), np.random.default_rng(2))
+
+    (_, _, T_a), (s_b, t_b, T_b) = draw(32), draw(64)
+    # One rotation; the normalised translation follows each subsample's own centroids.
+    assert np.allclose(T_a[:3, :3], T_b[:3, :3]) and len(s_b) == len(t_b) == 64

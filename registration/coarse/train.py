@@ -118,12 +118,23 @@ def make_pool(split: str, n: int, data: DataConfig, cache_dir: Path | None, prog
     return pool
 
 
-def pose_sample(aligned: np.ndarray, target: np.ndarray, data: DataConfig, n: int, rng: np.random.Generator):
-    """A fresh table-1 training sample from a base pair: (src_n, tgt_n, T_norm) in the unit sphere."""
+def pose_sample(
+    aligned: np.ndarray,
+    target: np.ndarray,
+    data: DataConfig,
+    n: int,
+    rng: np.random.Generator,
+    subsample_rng: np.random.Generator | None = None,
+):
+    """A fresh table-1 training sample from a base pair: (src_n, tgt_n, T_norm) in the unit sphere.
+
+    `subsample_rng` draws the points apart from the pose, so one pose can be sampled at two point counts (scoring
+    networks trained at different counts on the same poses); None draws both from `rng` (the training stream)."""
+    sub = subsample_rng or rng
     s = float(rng.uniform(*data.scale_range))
     c = target.mean(axis=0)
-    src = (aligned[rng.choice(len(aligned), n, replace=len(aligned) < n)] - c) * s + c
-    tgt = (target[rng.choice(len(target), n, replace=len(target) < n)] - c) * s + c
+    src = (aligned[sub.choice(len(aligned), n, replace=len(aligned) < n)] - c) * s + c
+    tgt = (target[sub.choice(len(target), n, replace=len(target) < n)] - c) * s + c
     R = se3.random_rotation_per_axis(rng, data.max_rotation_deg)
     t = rng.uniform(-data.max_translation_mm, data.max_translation_mm, 3)
     cs = src.mean(axis=0)
@@ -226,11 +237,13 @@ def train(
     val = [pose_sample(a, t, cfg.data, cfg.n_points, val_rng) for a, t in val_pool]
 
     net = EfficientDCP(cfg.net)
+    init_version = None
     if cfg.init_weights:
-        init = load_coarse_model(cfg.init_weights).net
-        if init.cfg != cfg.net:
-            raise ValueError(f"{cfg.init_weights}: its network {init.cfg} is not this run's {cfg.net}")
-        net.load_state_dict(init.state_dict())
+        init = load_coarse_model(cfg.init_weights)
+        if init.net.cfg != cfg.net:
+            raise ValueError(f"{cfg.init_weights}: its network {init.net.cfg} is not this run's {cfg.net}")
+        net.load_state_dict(init.net.state_dict())
+        init_version = init.version
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1])
     state = {"step": 0, "elapsed": 0.0, "best": None, "history": []}
@@ -299,6 +312,7 @@ def train(
         "n_points": cfg.n_points,
         "centre": cfg.data.centre,
         "data_seed": cfg.seed,
+        "init_version": init_version,  # a fine-tune's starting weights (their file may since have been replaced)
         "split_seeds": SPLIT_SEEDS,
         "steps": state["step"],
         "train_seconds": round(state["elapsed"], 1),
