@@ -97,8 +97,13 @@ def fit_fusion_task(train: list, held_out: list, spec: RunSpec, models_root: str
 
 
 @stage_task("fit-coarse")
-def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_name: str = "") -> dict:
-    """Train Efficient DCP within its budget, score it and the champion on the same held-out poses, register."""
+def fit_coarse_task(
+    train_config: dict, work_dir: str, models_root: str, from_champion: bool = False, pair_name: str = ""
+) -> dict:
+    """Train Efficient DCP within its budget, score it and the champion on the same held-out poses, register.
+
+    `from_champion`: fine-tune the champion (its network and point count, through the inference head) instead of
+    training `train_config`'s network from scratch."""
     import tempfile
     from pathlib import Path
 
@@ -109,6 +114,16 @@ def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_na
     cfg = TrainConfig.model_validate(train_config)
     registry = ModelRegistry(models_root)
     champion_version, champion_path = registry.champion("coarse")
+    if from_champion:
+        start = load_coarse_model(champion_path)
+        cfg = cfg.model_copy(
+            update={
+                "net": start.net.cfg,
+                "n_points": int(start.metadata.get("n_points", cfg.n_points)),
+                "init_weights": str(champion_path),
+                "train_head": cfg.train_head or HeadConfig(),
+            }
+        )
     with tempfile.TemporaryDirectory() as tmp:
         meta = train(cfg, Path(tmp), Path(work_dir))
         weights = Path(tmp) / f"{cfg.name}.pt"
@@ -132,4 +147,11 @@ def fit_coarse_task(train_config: dict, work_dir: str, models_root: str, pair_na
         version = registry.register("coarse", weights, {**meta, "parent": champion_version, "held_out": scores})
     if better:
         registry.promote("coarse", version)
-    return {"version": version, "champion_before": champion_version, "promoted": bool(better), "scores": scores}
+    return {
+        "version": version,
+        "champion_before": champion_version,
+        "promoted": bool(better),
+        "scores": scores,
+        "fine_tuned_from": champion_version if from_champion else None,
+        "seed": cfg.seed,
+    }

@@ -261,6 +261,27 @@ def test_the_retraining_task_registers_a_challenger_and_keeps_the_better_champio
     assert registry.get("coarse", "v1").metadata["held_out"]["champion"] == cp
 
 
+def test_the_retraining_task_can_fine_tune_the_champion(tmp_path):
+    # The schedule's default: the champion's own network and point count, continued through the inference head.
+    from storage.models import SHIPPED_VERSION, ModelRegistry
+    from tasks.training import fit_coarse_task
+
+    cfg = TrainConfig(name="edcp-ft", batch_size=1, steps=1, val_every=1, train_pairs=1, val_pairs=2, seed=3,
+                      lr=1e-9, lr_min=0.0, warmup_steps=0, data=DataConfig(points_per_view=800))  # fmt: skip
+    report = fit_coarse_task.fn(cfg.model_dump(mode="json"), str(tmp_path / "work"), str(tmp_path / "models"), True)
+    shipped = load_coarse_model()
+    assert report["fine_tuned_from"] == SHIPPED_VERSION and report["seed"] == 3
+    tuned = ModelRegistry(tmp_path / "models").get("coarse", report["version"]).metadata
+    assert tuned["init_version"] == shipped.version and tuned["n_points"] == shipped.metadata["n_points"]
+    assert tuned["train_config"]["net"] == shipped.net.cfg.model_dump(mode="json")
+    assert tuned["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
+    # lr ~0: the challenger is the champion, so both score alike on the same held-out poses.
+    ch, cp = report["scores"]["challenger"], report["scores"]["champion"]
+    assert abs(ch["mean_rot_err_deg"] - cp["mean_rot_err_deg"]) < 0.05 * cp["mean_rot_err_deg"] + 0.05
+    with pytest.raises(ValueError, match="seed 20"):
+        fit_coarse_task.fn({**cfg.model_dump(mode="json"), "seed": 20}, str(tmp_path / "w2"), str(tmp_path / "m2"))
+
+
 def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_one(tmp_path):
     import json
 

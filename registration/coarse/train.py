@@ -89,6 +89,10 @@ def make_pool(split: str, n: int, data: DataConfig, cache_dir: Path | None, prog
     """n base pairs of a split as (source_in_target_frame, target) arrays; cached as one .npz per config."""
     from registration.synthetic import make_pair  # imported here: the net and loss need no generator
 
+    if 10 <= seed < 30:
+        # Pair seeds are SPLIT_SEEDS[split] + seed * 100,000 + i: these seeds would draw another split's pairs
+        # (train seed 20 is the benchmark's test split).
+        raise ValueError(f"data seed {seed}: seeds 10-29 overlap the val/test splits; use 0-9 or 30 and up")
     key = f"{split}-{n}-{seed}-{data.fingerprint()}"
     path = cache_dir / f"pool-{key}.npz" if cache_dir else None
     if path is not None and path.is_file():
