@@ -208,8 +208,9 @@ class HeadConfig(Config):
     the larger part of the network's rotation error. The robust head sharpens the pointer, keeps the source
     points whose match is most confident and re-weights them by their residual (Cauchy IRLS).
 
-    Shipped weights, table 1 protocol: on the 50 validation pairs the parameters were chosen on, RMSE(R) 7.33 ->
-    4.82 deg and MAE(R) 4.57 -> 2.73; on bench coarse's 50 test pairs 6.22 -> 4.26 and 4.18 -> 2.71.
+    Chosen with the v2 weights on 50 validation pairs (table 1 protocol): RMSE(R) 7.33 -> 4.82 deg and MAE(R)
+    4.57 -> 2.73; on bench coarse's 50 test pairs 6.22 -> 4.26 and 4.18 -> 2.71. The v3 weights are fine-tuned
+    through this head (`TrainConfig.train_head`).
     """
 
     temperature: float = Field(0.5, gt=0, description="softmax temperature of the pointer (1 = as trained)")
