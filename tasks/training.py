@@ -114,6 +114,7 @@ def fit_coarse_task(
     cfg = TrainConfig.model_validate(train_config)
     registry = ModelRegistry(models_root)
     champion_version, champion_path = registry.champion("coarse")
+    start = None
     if from_champion:
         start = load_coarse_model(champion_path)
         cfg = cfg.model_copy(
@@ -128,7 +129,7 @@ def fit_coarse_task(
         meta = train(cfg, Path(tmp), Path(work_dir))
         weights = Path(tmp) / f"{cfg.name}.pt"
         challenger = load_coarse_model(weights)
-        champion = load_coarse_model(champion_path)
+        champion = start if from_champion else load_coarse_model(champion_path)
         # The same fixed held-out poses for both (the val split: parts never seen in training).
         val_pool = make_pool("val", cfg.val_pairs, cfg.data, Path(work_dir) / "pools", seed=cfg.seed)
 

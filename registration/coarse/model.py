@@ -254,8 +254,8 @@ class EfficientDCP(nn.Module):
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, head: HeadConfig | None = None):
         """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M).
 
-        `head` None is DCP's head (what the shipped weights were trained through); a HeadConfig is the inference
-        head, which training can also differentiate (`TrainConfig.train_head`).
+        `head` None is DCP's head (the base run's training head); a HeadConfig is the inference head, which training
+        can also differentiate (`TrainConfig.train_head`, as the v3 fine-tune did).
         """
         e_src = self.embed(src).transpose(1, 2)  # (B, N, D)
         e_tgt = self.embed(tgt).transpose(1, 2)
