@@ -114,13 +114,12 @@ def fit_coarse_task(
     cfg = TrainConfig.model_validate(train_config)
     registry = ModelRegistry(models_root)
     champion_version, champion_path = registry.champion("coarse")
-    start = None
+    champion = load_coarse_model(champion_path)
     if from_champion:
-        start = load_coarse_model(champion_path)
         cfg = cfg.model_copy(
             update={
-                "net": start.net.cfg,
-                "n_points": int(start.metadata.get("n_points", cfg.n_points)),
+                "net": champion.net.cfg,
+                "n_points": int(champion.metadata.get("n_points", cfg.n_points)),
                 "init_weights": str(champion_path),
                 "train_head": cfg.train_head or HeadConfig(),
             }
@@ -129,7 +128,6 @@ def fit_coarse_task(
         meta = train(cfg, Path(tmp), Path(work_dir))
         weights = Path(tmp) / f"{cfg.name}.pt"
         challenger = load_coarse_model(weights)
-        champion = start if from_champion else load_coarse_model(champion_path)
         # The same fixed held-out poses for both (the val split: parts never seen in training).
         val_pool = make_pool("val", cfg.val_pairs, cfg.data, Path(work_dir) / "pools", seed=cfg.seed)
 
