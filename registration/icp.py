@@ -49,14 +49,16 @@ class ICPConfig(Config):
     coarse_point_to_point: int = Field(1, ge=0, description="the coarsest levels run point-to-point (wider basin)")
     voxels_mm: list[float] | None = Field(None, description="explicit pyramid, coarse to fine; None = automatic")
     coarse_fraction: float = Field(0.04, gt=0, description="coarsest voxel / target bounding-box diagonal")
-    # Off by default. From a start the coarse stage verified at voxel v, a first level at 0.04 of the diagonal
-    # (1.5-4 v, gate 6 voxels, point-to-point) walked a manifold from 0.5 mm to a quarter turn 75 mm off and a bracket
-    # from 0.09 to 7 mm; starting at v / 2 with the finer levels' gate and estimator the channel alone landed within
-    # 0.05 mm on 83 of 96 table 4 pairs (82), within 1 mm on 88 (85), in 0.69 s (0.84). But NDT and the fusion
-    # already rescued every one of those pairs, and a 5000-point scan against its CAD model, started 2.2 deg off,
-    # stayed there from v / 2, v or 2 v and the fusion kept it: the wide first level is the safer default.
+    # From a start the coarse stage verified at voxel v, a first level at 0.04 of the diagonal (1.5-4 v, gate 6 voxels,
+    # point-to-point) walked a manifold from 0.5 mm to a quarter turn 75 mm off and a bracket from 0.09 to 7 mm. Off
+    # until the twentieth session, because at 200k points NDT and the fusion rescued those pairs (starting at v / 2 the
+    # channel alone landed within 0.05 mm on 83 of 96 table 4 pairs against 82, within 1 mm on 88 against 85, in 0.69
+    # s against 0.84). At `make demo`'s 20k points (sigma 0.05 mm) they do not: over 144 demo pairs (24 days) the wide
+    # level took a bracket verified at 0.065 mm to 4.8 mm and NDT ended 0.8 mm off, fused 0.31 mm, unflagged; ICP past
+    # 0.1 mm GT RMS 19 -> 11 of 144 at v / 2 with final_max_iterations 60 (at v: 14). The wide pyramid stays for a
+    # start the coarse stage did not verify, and NDT keeps its own from every start.
     verified_start_voxels: float = Field(
-        0.0, ge=0, description="with a verified start (Prepared.init_voxel_mm), the first voxel / that voxel; 0 = off"
+        0.5, ge=0, description="with a verified start (Prepared.init_voxel_mm), the first voxel / that voxel; 0 = off"
     )
     fine_spacings: float = Field(5.0, gt=0, description="finest pyramid voxel in units of the target point spacing")
     final_level: bool = Field(True, description="finish on random subsets of the raw clouds (no voxel bias)")
@@ -96,6 +98,10 @@ class ICPConfig(Config):
     kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
     normals_max_nn: int = Field(12, ge=5)
     max_iterations: int = Field(30, ge=1, description="per level")
+    # A slide along what a one-sided overlap leaves weakly held shrinks by a fraction per iteration: on 144 demo pairs
+    # (20k points, sigma 0.05 mm) from a verified start 30 iterations left the finest level unsettled on 60 and 13
+    # ended past 0.1 mm GT RMS; 60 left 11 (a bracket 0.121 -> 0.032 mm), the others stopped where they had settled.
+    final_max_iterations: int | None = Field(60, ge=1, description="the finest level's (None = max_iterations)")
     chunk: int = Field(3, ge=1, description="iterations between convergence tests")
     tolerance: float = Field(0.01, gt=0, description="a level has converged when a chunk moves points < this x voxel")
     final_tolerance: float = Field(1e-3, gt=0, description="the same at the finest level")
@@ -401,7 +407,8 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                     src, tgt, max_dist, config.kernel, p.extent_mm / 2, ratio, weight, index=index
                 )
             n_iter, level_converged, degenerate = 0, False, False
-            while n_iter < config.max_iterations:
+            max_iter = config.final_max_iterations if final and config.final_max_iterations else config.max_iterations
+            while n_iter < max_iter:
                 # Tested at the level's start only: the chunks of a level start near where it ends (the coarse
                 # stage's hypotheses and the channels' levels alike), and a test per chunk cost 0.1 s a pair there.
                 if watch is not None and n_iter == 0 and watch.degenerate(T, scale):
@@ -455,12 +462,13 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
         problems.append(f"fitness {fitness:.3f} < {config.min_fitness}")
     if fitness > 0 and rmse > config.max_rmse_ratio * final_dist:
         problems.append(f"residual {rmse:.3f} mm > {config.max_rmse_ratio} x correspondence distance {final_dist:.3f}")
+    unsettled = f"finest level did not settle within {iterations[-1] if iterations else 0} iterations"
     if len(levels) < len(voxels):
         problems.append(f"lost all correspondences at level {len(levels) - 1}")
     elif not level_converged:
-        problems.append(f"finest level did not settle within {config.max_iterations} iterations")
+        problems.append(unsettled)
     # An unsettled finest level with a good fit is still a usable answer; a poor fit is not.
-    converged = not problems or problems == [f"finest level did not settle within {config.max_iterations} iterations"]
+    converged = not problems or problems == [unsettled]
     return StageResult(
         method="multiscale_icp",
         T_target_source=T,

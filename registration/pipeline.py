@@ -180,11 +180,24 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     coarse.message += f"; kept the prior instead (fitness {prior_fitness:.3f}, {why})"
 
 
-def fine_start(prepared: Prepared, coarse: StageResult, config: PipelineConfig) -> tuple[Prepared, ICPConfig]:
+def fine_start(
+    prepared: Prepared, coarse: StageResult, config: PipelineConfig, target_is_scan: bool = True
+) -> tuple[Prepared, ICPConfig]:
     """The fine channels' start from the coarse stage's result: the pair posed at its transform, with the voxel it
-    verified at, and the ICP config (a kept robot-pose prior starts ICP at that voxel: `prior_start_voxels`)."""
-    start = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if coarse.converged else None)
+    verified at (unless the stage found it ambiguous), and the ICP config (a kept robot-pose prior starts ICP at that
+    voxel: `prior_start_voxels`).
+
+    Against a CAD model (`target_is_scan` False) ICP keeps its wide first level from any start: the model holds every
+    point the scan saw, so its point-to-point pairs carry none of the partial-overlap pull that slides a view pair,
+    and its basin is wider (a 5000-point scan verified 2.4 deg off its model stayed 2.1 deg off from v / 2; the wide
+    level ended 0.001 deg off)."""
+    # An ambiguous pose (another fitted nearly as well, or a turn barely moves the fit) is not a verified start: from
+    # a `bench medpnet` pump body 14 deg off about its bore, flagged so, the wide level found the truth, v / 2 did not.
+    verified = coarse.converged and not coarse.extra.get("ambiguous")
+    start = prepared.with_init(coarse.T_target_source, coarse.extra.get("voxel_mm") if verified else None)
     icp = config.icp
+    if not target_is_scan:
+        return start, icp.model_copy(update={"verified_start_voxels": 0.0})
     if coarse.extra.get("chosen") == "prior" and config.prior_start_voxels > 0 and icp.verified_start_voxels <= 0:
         icp = icp.model_copy(update={"verified_start_voxels": config.prior_start_voxels})
     return start, icp
@@ -291,7 +304,7 @@ def register(
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared, target_is_scan)
     surface, normals_future = None, None
     # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
-    prepared, icp_config = fine_start(prepared, coarse, config)
+    prepared, icp_config = fine_start(prepared, coarse, config, target_is_scan)
     if config.parallel:
         futures = submit_channels(source, target, coarse.T_target_source, icp_config, config.ndt, prepared)
         # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, 0.02 s

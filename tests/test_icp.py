@@ -86,7 +86,7 @@ def test_the_numpy_final_gicp_is_open3ds_iteration():
 
 
 def test_a_verified_start_begins_the_pyramid_at_its_voxel():
-    # With verified_start_voxels (off by default) a pose verified at voxel v starts the pyramid at v / 2 with the fine
+    # With verified_start_voxels (0.5, the default) a pose verified at voxel v starts the pyramid at v / 2 with the fine
     # levels' estimator instead of a part-scale point-to-point level, and still lands on the truth.
     from registration.icp import align_prepared
     from registration.preprocess import prepare

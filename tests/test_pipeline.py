@@ -67,11 +67,10 @@ def test_an_overlap_that_is_mostly_one_face_is_marked_for_review(config, models,
     assert RegistrationResult.from_json(res.to_json()).review == res.review  # the archived JSON says it too
 
 
-def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_may_start_at_the_verified_voxel(
-    config, models
-):
-    # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: ICP's
-    # wide first level (0.04 of the diagonal, point-to-point) turns the part 61 deg about its bore, where the fusion's
+def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
+    # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: from the
+    # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,
+    # point-to-point, the start for an unverified pose) it turns the part 61 deg about its bore, where the fusion's
     # residual cannot tell that pose from the truth. A channel that far from a kept prior takes no part.
     from bench.coarse import TEST_SEED, robot_prior
     from registration.icp import align_prepared
@@ -83,18 +82,24 @@ def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_may_sta
     res = register(pair.source, pair.target, config, models, prior_T_target_source=prior)
     assert res.stages["coarse"].extra["chosen"] == "prior" and res.error is None
     assert metrics.rotation_error_deg(res.stages["coarse"].T_target_source, pair.T_target_source) < 1.0
+    assert res.stages["icp"].extra["verified_start"]
+    assert metrics.rotation_error_deg(res.stages["icp"].T_target_source, pair.T_target_source) < 0.1
+    assert metrics.rotation_error_deg(res.T_target_source, pair.T_target_source) < 0.1
+
+    wide = config.model_copy(update={"icp": config.icp.model_copy(update={"verified_start_voxels": 0.0})})
+    res = register(pair.source, pair.target, wide, models, prior_T_target_source=prior)
     assert metrics.rotation_error_deg(res.stages["icp"].T_target_source, pair.T_target_source) > 45.0
     fused = res.stages["fused"]
     assert set(fused.extra["ruled_out"]) == {"icp"} and "icp left out: turned" in fused.message
     assert fused.extra["weights"]["ndt"] == 1.0
     assert metrics.rotation_error_deg(res.T_target_source, pair.T_target_source) < 10.0
-    # The start `register` and the flow's ICP task take: the verified voxel travels with the coarse pose. With
-    # prior_start_voxels ICP starts there from a kept prior and holds the truth (off by default: see its comment).
+    # The start `register` and the flow's ICP task take: the verified voxel travels with the coarse pose, and
+    # prior_start_voxels sets ICP's start there from a kept prior where ICPConfig leaves it off.
     p = prepare(pair.source, pair.target, None)
     coarse = coarse_stage(pair.source, pair.target, config, models, prior, p)
-    start, icp = fine_start(p, coarse, config)
+    start, icp = fine_start(p, coarse, wide)
     assert start.init_voxel_mm == coarse.extra["voxel_mm"] and icp.verified_start_voxels == 0.0
-    at_voxel = config.model_copy(update={"prior_start_voxels": 1.0})
+    at_voxel = wide.model_copy(update={"prior_start_voxels": 1.0})
     start, icp = fine_start(p, coarse, at_voxel)
     assert icp.verified_start_voxels == 1.0
     held = align_prepared(start, icp)
@@ -268,3 +273,52 @@ def test_a_prior_that_agrees_with_the_chosen_pose_settles_its_ambiguity_and_one_
     _prefer_prior(rescored, PipelineConfig())
     assert rescored.extra["chosen"] == "prior" and rescored.fitness == 0.94 and rescored.rmse_mm == 0.5
     np.testing.assert_allclose(rescored.T_target_source, T_fine)
+
+
+def test_a_flat_bracket_verified_in_place_stays_there(tmp_path, config, models):
+    # `make demo`'s 2026-12-18 bracket (part 2, views 1-2; 20k points, sigma 0.05 mm): the coarse stage kept the robot
+    # pose, verified 0.065 mm GT RMS off. ICP's wide first level (point-to-point, 0.04 of the diagonal) slid it 2-5 mm
+    # along the plate, NDT ended 0.8 mm off and the fusion blended them to 0.31-1.57 mm, unflagged. From the verified
+    # voxel ICP holds it.
+    from datetime import date
+
+    from registration.synthetic.config import ScannerConfig as Scanner
+    from registration.synthetic.config import SynthConfig
+    from registration.synthetic.dataset import synth_part
+    from storage.datasets import stamp_base_ns, write_inbox_part
+    from tasks.pairs import discover_pairs, load_pair
+
+    day = date(2026, 12, 18)
+    cfg = SynthConfig(parts=3, views=3, seed=day.toordinal() % 100_000, scanner=Scanner(n_points=20_000, noise_mm=0.05))
+    sp = synth_part(cfg, 2, base_stamp_ns=stamp_base_ns(day))
+    write_inbox_part(tmp_path, day, sp, station=cfg.station)
+    ref = next(r for r in discover_pairs(tmp_path, day, day) if r.pair_id.endswith("/1-2"))
+    assert ref.family == "bracket"
+    pair = load_pair(ref)
+    res = register(pair.source, pair.target, config, models, prior_T_target_source=pair.prior_T_target_source)
+    assert res.error is None and res.stages["icp"].extra["verified_start"]
+    gt = pair.gt_T_target_source
+    assert metrics.gt_point_rmse_mm(pair.source, res.stages["coarse"].T_target_source, gt) < 0.1
+    assert metrics.gt_point_rmse_mm(pair.source, res.stages["icp"].T_target_source, gt) < 0.1
+    assert metrics.gt_point_rmse_mm(pair.source, res.T_target_source, gt) < 0.1
+
+
+def test_fine_start_passes_the_verified_voxel_only_for_a_pose_the_coarse_stage_pinned_down():
+    from registration.pipeline import fine_start
+    from registration.preprocess import prepare
+    from registration.results import StageResult
+
+    pair = make_pair(7, n_points=3000)
+    p = prepare(pair.source, pair.target, None)
+    cfg = PipelineConfig()
+    verified = StageResult("coarse", pair.T_target_source, converged=True, extra={"voxel_mm": 4.0})
+    start, icp = fine_start(p, verified, cfg)
+    assert start.init_voxel_mm == 4.0 and icp.verified_start_voxels == 0.5
+    assert np.allclose(start.init_T_target_source, pair.T_target_source)
+    # Another pose fitted nearly as well: ICP's wide level searches again.
+    ambiguous = StageResult("coarse", pair.T_target_source, converged=True, extra={"voxel_mm": 4.0, "ambiguous": "x"})
+    assert fine_start(p, ambiguous, cfg)[0].init_voxel_mm is None
+    unverified = StageResult("coarse", pair.T_target_source, extra={"voxel_mm": 4.0})
+    assert fine_start(p, unverified, cfg)[0].init_voxel_mm is None
+    # Against a CAD model's sample the wide level stays whatever the start.
+    assert fine_start(p, verified, cfg, target_is_scan=False)[1].verified_start_voxels == 0.0
