@@ -99,8 +99,8 @@ class ICPConfig(Config):
     normals_max_nn: int = Field(12, ge=5)
     max_iterations: int = Field(30, ge=1, description="per level")
     # A slide along what a one-sided overlap leaves weakly held shrinks by a fraction per iteration: on 144 demo pairs
-    # (20k points, sigma 0.05 mm) from a verified start 30 iterations left the finest level unsettled on 60 and 13
-    # ended past 0.1 mm GT RMS; 60 left 11 (a bracket 0.121 -> 0.032 mm), the others stopped where they had settled.
+    # (20k points, sigma 0.05 mm) from a verified start, 30 iterations left the ICP channel past 0.1 mm GT RMS on 13
+    # and 60 on 11 (a bracket 0.121 -> 0.032 mm); on 8 noisy 200k table 4 pairs most finest levels settle under 30.
     final_max_iterations: int | None = Field(60, ge=1, description="the finest level's (None = max_iterations)")
     chunk: int = Field(3, ge=1, description="iterations between convergence tests")
     tolerance: float = Field(0.01, gt=0, description="a level has converged when a chunk moves points < this x voxel")
