@@ -95,6 +95,13 @@ class ICPConfig(Config):
     degenerate_point_weight: float = Field(
         0.1, gt=0, description="the point-to-point term's weight there, against 1 for the point-to-plane term"
     )
+    # Above `degenerate_eigen_ratio` a level runs unregularised, yet a one-sided overlap may still leave its final
+    # position along a face to few points. On 144 `make demo` pairs (24 days to 2026-12-18) the smallest tested ratio
+    # of every pair that ended past 0.1 mm GT RMS and unflagged was 4.4e-4 or less on 7 of 11, and no pair that ended
+    # within 0.1 mm tested below 1.7e-3: between the two, such a pair is marked for review, not changed.
+    review_eigen_ratio: float = Field(
+        1e-3, ge=0, lt=1, description="point-to-plane levels: below this smallest / largest eigenvalue, mark for review"
+    )
     kernel_sigmas: float = Field(4.0, gt=0, description="kernel scale / previous level's residual RMSE")
     normals_max_nn: int = Field(12, ge=5)
     max_iterations: int = Field(30, ge=1, description="per level")
@@ -431,6 +438,7 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                     break
             iterations.append(n_iter)
             prev_rmse = result.inlier_rmse if result.fitness > 0 else None
+            ratio_now = watch.last_ratio if watch is not None else None
             levels.append(
                 {
                     "voxel_mm": voxel,
@@ -443,7 +451,9 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
                     "converged": level_converged,
                     "degenerate": degenerate,
                     # Smallest / largest eigenvalue of the level's point-to-plane normal equations (None: not tested).
-                    "eigen_ratio": watch.last_ratio if watch is not None else None,
+                    "eigen_ratio": ratio_now,
+                    # Below `review_eigen_ratio`: RegistrationResult.review marks the pair (results.weakly_held).
+                    "weakly_held": degenerate or (ratio_now is not None and ratio_now < config.review_eigen_ratio),
                     "seconds": time.perf_counter() - t_level,
                 }
             )

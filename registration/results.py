@@ -50,14 +50,15 @@ STAGES = ("coarse", "icp", "ndt", "fused")
 
 
 def weakly_held(icp: StageResult | None) -> str | None:
-    """Why the overlap holds the pose weakly, or None: an ICP level found its point-to-plane normal equations rank
-    deficient (`registration.icp.ICPConfig.degenerate_eigen_ratio`). The level then holds the free directions with a
-    point-to-point term, but the final position along them rests on few points: `make demo`'s gearbox housing, whose
-    overlap is mostly one face, ended 0.15 mm off unflagged before this reason (the only one of its 6 pairs, and of
-    the 64 table 4 pairs of `bench medpnet` none, whose levels tested 4e-3 or more)."""
+    """Why the overlap holds the pose weakly, or None: an ICP level found its point-to-plane normal equations near
+    rank deficient (`registration.icp.ICPConfig.review_eigen_ratio`; below `degenerate_eigen_ratio` the level also
+    holds the free directions with a point-to-point term). The final position along them then rests on few points:
+    `make demo`'s gearbox housing, whose overlap is mostly one face, ended 0.15 mm off unflagged before this reason,
+    and of the 64 table 4 pairs of `bench medpnet` none tested below 4e-3."""
     if icp is None:
         return None
-    levels = [lv for lv in icp.extra.get("levels", []) if lv.get("degenerate")]
+    # "weakly_held" is recorded since the review threshold (2026-12-22); older archived results carry "degenerate".
+    levels = [lv for lv in icp.extra.get("levels", []) if lv.get("weakly_held", lv.get("degenerate"))]
     if not levels:
         return None
     worst = min(levels, key=lambda lv: lv.get("eigen_ratio") or 0.0)
@@ -65,7 +66,7 @@ def weakly_held(icp: StageResult | None) -> str | None:
     ratio_text = f", smallest / largest eigenvalue {ratio:.1e}" if ratio is not None else ""
     return (
         f"overlap weakly held: ICP's point-to-plane fit at the {worst['voxel_mm']:.2f} mm level leaves a direction "
-        f"free{ratio_text} (mostly one surface?): the position along it may be off"
+        f"nearly free{ratio_text} (mostly one surface?): the position along it may be off"
     )
 
 

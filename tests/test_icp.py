@@ -152,7 +152,15 @@ def test_a_point_to_plane_level_leaves_what_the_overlap_does_not_hold_where_it_s
     # What a user reads (RegistrationResult.review): the weakly held one named with its level, the other not at all.
     assert "overlap weakly held" in weakly_held(held) and weakly_held(r) is None
     tested = [level["eigen_ratio"] for level in r.extra["levels"] if level["eigen_ratio"] is not None]
-    assert tested and min(tested) >= cfg.degenerate_eigen_ratio  # point-to-plane levels tested; GICP's are not
+    assert tested and min(tested) >= cfg.review_eigen_ratio  # point-to-plane levels tested; GICP's are not
+    # Marked without being regularised: the review's threshold stands on its own.
+    marked = align_prepared(prepared, cfg.model_copy(update={"degenerate_eigen_ratio": 1e-9}))
+    assert not any(level["degenerate"] for level in marked.extra["levels"])
+    assert "overlap weakly held" in weakly_held(marked)
+    unmarked = align_prepared(
+        prepared, cfg.model_copy(update={"degenerate_eigen_ratio": 1e-9, "review_eigen_ratio": 0})
+    )
+    assert weakly_held(unmarked) is None
 
 
 def test_the_polish_robust_pass_removes_the_pull_of_pairs_across_edges():
