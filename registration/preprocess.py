@@ -243,6 +243,15 @@ class Prepared:
         stage's dense fitness, the visibility test) sees the same points."""
         return self.cached_clouds(("source_sample", n), lambda: random_subset(self.source, n, seed=1))
 
+    def dense_fitness(self, T_target_source: np.ndarray, gate_mm: float, n_points: int) -> float:
+        """Fraction of a raw source sample within gate_mm of a raw target point: at a gate near the point spacing a
+        symmetric wrong pose loses the points its mismatched holes, bosses and edges leave unpaired, and a pose slid
+        along a face the points past the other view's edge, which voxel centroids at a few spacings blur over."""
+        index = self.cached_clouds(("target_knn",), lambda: knn_index(self.target))
+        sample = self.source_sample(n_points)  # one draw per pair, not one per pose
+        _, d2 = nearest(index, se3.apply(T_target_source, sample))
+        return float(np.mean(d2[:, 0] <= gate_mm**2))
+
     def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
         """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""
         key = (which, round(voxel, 9))

@@ -67,6 +67,26 @@ def test_an_overlap_that_is_mostly_one_face_is_marked_for_review(config, models,
     assert RegistrationResult.from_json(res.to_json()).review == res.review  # the archived JSON says it too
 
 
+def test_a_prior_the_verification_slides_along_a_face_stands_as_given_and_the_pair_is_marked(
+    config, models, gearbox_pair_the_verifier_slides
+):
+    # Before CoarseConfig.prior_keep_margin the coarse stage left this pair 14.5 mm GT RMS off (the robot pose, 0.73
+    # mm off, verified to dense fitness 0.745 against its own 0.906), and the final pose was NDT's by luck.
+    source, target, truth, prior = gearbox_pair_the_verifier_slides
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    coarse = res.stages["coarse"]
+    h = next(h for h in coarse.extra["hypotheses"] if h["name"] == "prior")
+    assert h.get("kept_as_given") and h["given_dense_fitness"] > h["verified_dense_fitness"] + 0.1
+    assert metrics.gt_point_rmse_mm(source, coarse.T_target_source, truth) < 0.5
+    assert metrics.rotation_error_deg(res.T_target_source, truth) < 0.5
+    # Its ICP level tests 1.2e-4, above the regularising ratio and below the review's: a person hears of it (the
+    # final GICP level slides ~1 mm along the face, and no fit residual shows it).
+    levels = res.stages["icp"].extra["levels"]
+    assert not any(lv["degenerate"] for lv in levels) and any(lv["weakly_held"] for lv in levels)
+    assert res.review is not None and "overlap weakly held" in res.review, res.review
+
+
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
     # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: from the
     # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,

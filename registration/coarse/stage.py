@@ -57,6 +57,15 @@ class CoarseConfig(Config):
     prior_turn_margin_deg: float = Field(
         5.0, ge=0, description='"both": the better fit is kept unless it turned the prior this much more than the other'
     )
+    # Where an overlap is mostly one face the short ICP's coarse gate (2 voxels) slides a pose along it: on `make
+    # demo`'s gearbox housing of 2026-12-18 (views 1-2) it took the robot pose, 0.73 mm GT RMS off, and the truth
+    # itself, to 14.5 mm (dense fitness 0.745 against the prior's 0.906). Such a verification fits worse at a point
+    # spacing than the pose it was given: the robot pose then stands as it came, scored at the verifier's voxel.
+    # Over 144 demo pairs it fired on 5 and took the coarse poses past 1 mm from 10 to 6 (README, "How the prior is
+    # used"); a prior 2 deg off, as bench coarse's, fits worse than its verification and is left to it.
+    prior_keep_margin: float = Field(
+        0.02, ge=0, description="the prior as given stands when its dense fitness beats its verified pose's by this"
+    )
     symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
     round_axis_ratio: float = Field(0.8, gt=0, le=1, description="two principal spreads this close: a round axis")
     # Pump bodies carry stubs on quarter azimuths and bolt circles of 6: a quarter or a sixth turn of the leader
@@ -166,6 +175,30 @@ def _prior_verifier(p: Prepared, config: CoarseConfig, wide: _Verifier):
     return tight if config.prior_verification == "tight" else _BothWays(wide, tight, config.prior_turn_margin_deg)
 
 
+def _voxel_score(p: Prepared, T_target_source: np.ndarray, voxel: float, gate_mm: float) -> tuple[float, float]:
+    """(fitness, rmse_mm) of a pose as it stands at a voxel level: what the verifier's ICP reports, without moving."""
+    src, tgt = p.level("source", voxel)[0], p.level("target", voxel)[0]
+    index = p.cached_clouds(("level_knn", round(voxel, 9)), lambda: knn_index(tgt))
+    _, d2 = nearest(index, se3.apply(T_target_source, src))
+    inliers = d2[:, 0] <= gate_mm**2
+    if not inliers.any():
+        return 0.0, float("inf")
+    return float(inliers.mean()), float(np.sqrt(d2[inliers, 0].mean()))
+
+
+def _keep_prior_if_verification_slid(p: Prepared, h: dict, config: CoarseConfig, voxel: float) -> None:
+    """The prior hypothesis `h` back at the pose it was given when that fits better at a point spacing than where
+    its verification took it (see CoarseConfig.prior_keep_margin); both dense fitnesses go into `h`."""
+    gate = config.dense_gate_spacings * p.spacing_mm
+    T0 = se3.from_list(h["T_initial"])
+    given = p.dense_fitness(T0, gate, config.dense_points)
+    verified = p.dense_fitness(se3.from_list(h["T_target_source"]), gate, config.dense_points)
+    h.update(given_dense_fitness=given, verified_dense_fitness=verified)
+    if given > verified + config.prior_keep_margin:
+        fitness, rmse = _voxel_score(p, T0, voxel, config.verify_distance_voxels * voxel)
+        h.update(T_target_source=se3.as_list(T0), fitness=fitness, rmse_mm=rmse, kept_as_given=True)
+
+
 def _leader(hypotheses: list[dict]) -> dict:
     """Highest verified fitness; within 0.01 of it, the lower residual."""
     top = max(h["fitness"] for h in hypotheses)
@@ -196,7 +229,7 @@ def fine_score(
     T, _, _ = verify(np.asarray(T_target_source, dtype=np.float64))
     fine_voxel = verify.voxel / config.fine_factor
     T, _, rmse = _Verifier(p, config, voxel=fine_voxel)(T)
-    return _dense_fitness(p, T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
+    return p.dense_fitness(T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
 
 
 def _violation(h: dict) -> float:
@@ -228,16 +261,6 @@ def _ambiguous(best: dict, finalists: list[dict], config: CoarseConfig) -> str |
                 "(near-symmetric part?): pass a robot-pose prior"
             )
     return None
-
-
-def _dense_fitness(p: Prepared, T_target_source: np.ndarray, gate_mm: float, n_points: int) -> float:
-    """Fraction of a raw source sample within gate_mm of a raw target point: at a gate near the point spacing a
-    symmetric wrong pose loses the points its mismatched holes, bosses and edges leave unpaired, which voxel
-    centroids at a few spacings blur over."""
-    index = p.cached_clouds(("target_knn",), lambda: knn_index(p.target))
-    sample = p.source_sample(n_points)  # one draw per pair, not one per finalist
-    _, d2 = nearest(index, se3.apply(T_target_source, sample))
-    return float(np.mean(d2[:, 0] <= gate_mm**2))
 
 
 def _weak_rotation(p: Prepared, T_target_source: np.ndarray, voxel: float, config: CoarseConfig) -> str | None:
@@ -353,7 +376,7 @@ def _decide(
         # truth on 96 table 4 pairs (the truth screened 0.04-0.07 below a wrong pose at most), and each fine
         # verification it saves costs 0.1-0.2 s at 200k points. The leader (top verified fitness) is never dropped:
         # a flat cover's truth verified 8 mm off screened 0.31 against its flip's 0.79, and its fine pose wins.
-        screen = [_group_score(g[1], "screen_dense_fitness", lambda T=g[0]: _dense_fitness(p, T, gate,
+        screen = [_group_score(g[1], "screen_dense_fitness", lambda T=g[0]: p.dense_fitness(T, gate,
                                                                                             config.dense_points // 4))
                   for g in groups]  # fmt: skip
         lead = _leader(finalists)
@@ -370,7 +393,7 @@ def _decide(
             done = next((h for h in members if "dense_fitness" in h), None)
             if done is None:
                 T_f, f_fit, f_rmse = fine(T_g)
-                dense = _dense_fitness(p, T_f, gate, config.dense_points)
+                dense = p.dense_fitness(T_f, gate, config.dense_points)
                 if dense < config.converged_dense_ratio * f_fit and config.stalled_refine_spacings > 0:
                     T_f, f_fit, f_rmse, dense = _refine_stalled(
                         p, config, fine_voxel, T_f, (f_fit, f_rmse, dense), gate
@@ -448,7 +471,7 @@ def _refine_stalled(p: Prepared, config: CoarseConfig, fine_voxel: float, T_f: n
     T_d, _, _ = deep(T_f)
     # Scored in place (point-to-plane within 2 fine voxels): the fine verifier's wide first level walks it back.
     T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine_voxel, tight=True)(T_d)
-    dense_d = _dense_fitness(p, T_d, gate, config.dense_points)
+    dense_d = p.dense_fitness(T_d, gate, config.dense_points)
     return (T_d, fit_d, rmse_d, dense_d) if dense_d > scores[2] else (T_f, *scores)
 
 
@@ -497,6 +520,9 @@ def coarse_align(
 
     if prior_T_target_source is not None:
         add("prior", np.asarray(prior_T_target_source, dtype=np.float64))
+        t = time.perf_counter()
+        _keep_prior_if_verification_slid(p, hypotheses[-1], config, verify.voxel)
+        timings["prior_check"] = time.perf_counter() - t
 
     def network(iterations: int, T_init: np.ndarray | None = None) -> np.ndarray:
         return model.predict(source, target, n_points=config.n_points, iterations=iterations,
