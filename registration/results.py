@@ -59,6 +59,16 @@ def weakly_held(icp: StageResult | None) -> str | None:
         return None
     # "weakly_held" is recorded since the review threshold (2026-12-22); older archived results carry "degenerate".
     levels = [lv for lv in icp.extra.get("levels", []) if lv.get("weakly_held", lv.get("degenerate"))]
+    finest = (icp.extra.get("levels") or [{}])[-1]
+    if not levels and icp.converged and finest.get("converged") is False:
+        # A good fit whose finest level still moves at its last iteration is sliding where the fit is flat: of 288
+        # `make demo` pairs (seeds 0 and 1) 17 ended so, and ICP ended past 0.1 mm GT RMS on 14 of them (at 0.014-0.032
+        # mm on the other 3), against 4 of the other 271.
+        n_iter = icp.iterations[-1] if icp.iterations else 0
+        return (
+            f"overlap weakly held: ICP's finest level ({finest['voxel_mm']:.2f} mm) was still moving after {n_iter} "
+            "iterations (sliding along a surface?): its position may be off"
+        )
     if not levels:
         return None
     worst = min(levels, key=lambda lv: lv.get("eigen_ratio") or 0.0)

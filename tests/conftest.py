@@ -7,32 +7,39 @@ import pytest
 from registration import se3
 
 
-def demo_gearbox_views_2_to_1(seed: int):
-    """`make demo`'s gearbox housing (part 0 of a day's seed, 3 parts x 3 views at 20k points), views 2 -> 1: an
-    overlap that is mostly one face, so point-to-plane holds only four of the six degrees of freedom there.
+def demo_gearbox_pair(seed: int, k: int = 1):
+    """`make demo`'s gearbox housing (part 0 of a day's seed, 3 parts x 3 views at 20k points), views k + 1 -> k:
+    overlaps that are mostly one face, so point-to-plane holds only four of the six degrees of freedom there.
     Returns (source, target, T_target_source truth, the robot's T_target_source)."""
     from registration.synthetic.config import ScannerConfig, SynthConfig
     from registration.synthetic.dataset import synth_part
 
     cfg = SynthConfig(parts=3, views=3, seed=seed, scanner=ScannerConfig(n_points=20_000, noise_mm=0.05))
     sp = synth_part(cfg, 0)
-    target, source = sp.views[1], sp.views[2]
+    target, source = sp.views[k], sp.views[k + 1]
 
     def robot(v):
         return v.T_world_tcp @ sp.T_tcp_sensor
 
     prior = se3.invert(robot(target)) @ robot(source)
-    return source.view.points, target.view.points, sp.pairs[1].T_target_source, prior
+    return source.view.points, target.view.points, sp.pairs[k].T_target_source, prior
 
 
 @pytest.fixture(scope="session")
 def gearbox_pair_on_one_face():
     """The production day 2026-12-14 (seed 0): SYN39964-00000, views 2 -> 1."""
-    return demo_gearbox_views_2_to_1(39_964)
+    return demo_gearbox_pair(39_964)
 
 
 @pytest.fixture(scope="session")
 def gearbox_pair_the_verifier_slides():
     """The production day 2026-12-18 (seed 0): SYN39968-00000, views 2 -> 1, where the coarse verifier's short ICP
     slides even the exact truth 14.5 mm along the face."""
-    return demo_gearbox_views_2_to_1(39_968)
+    return demo_gearbox_pair(39_968)
+
+
+@pytest.fixture(scope="session")
+def gearbox_pair_icp_slides_unsettled():
+    """The production day 2026-11-26 (seed 0): SYN39946-00000, views 1 -> 0, whose ICP's finest level still slides
+    after its 60 iterations (ICP 0.17 mm GT RMS off, NDT 0.09) while every level tests well held (1.75e-3)."""
+    return demo_gearbox_pair(39_946, 0)

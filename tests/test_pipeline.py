@@ -87,6 +87,19 @@ def test_a_prior_the_verification_slides_along_a_face_stands_as_given_and_the_pa
     assert res.review is not None and "overlap weakly held" in res.review, res.review
 
 
+def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, gearbox_pair_icp_slides_unsettled):
+    # No level tests below the review's eigenvalue ratio, yet the finest level is still moving at its last iteration:
+    # where the fit is flat along a face, where it stops is not where the data put it.
+    source, target, truth, prior = gearbox_pair_icp_slides_unsettled
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    icp = res.stages["icp"]
+    assert icp.converged and not icp.extra["levels"][-1]["converged"]
+    assert not any(lv["weakly_held"] for lv in icp.extra["levels"])
+    assert metrics.rotation_error_deg(res.T_target_source, truth) < 0.5  # registered, not flipped
+    assert res.review is not None and "was still moving" in res.review, res.review
+
+
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
     # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: from the
     # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,
