@@ -492,6 +492,7 @@ def _run(p: Prepared, config: ICPConfig) -> StageResult:
             "levels": levels,
             "voxels_mm": [lv["voxel_mm"] for lv in levels],
             "spacing_mm": p.spacing_mm,
+            "extent_mm": p.extent_mm,  # how far a turn moves the part's points (results.weakly_held compares poses)
             "stray_removed": list(p.stray_removed),
             "method": config.method,
             "verified_start": verified,

@@ -49,21 +49,35 @@ class StageResult:
 STAGES = ("coarse", "icp", "ndt", "fused")
 
 
-def weakly_held(icp: StageResult | None) -> str | None:
+def _final_follows(icp: StageResult, fused: StageResult | None, ndt: StageResult | None) -> bool:
+    """Whether the final pose stayed nearer ICP's than NDT's (True where it cannot be told)."""
+    extent = icp.extra.get("extent_mm")
+    if fused is None or ndt is None or not extent:
+        return True
+    T = fused.T_target_source
+    return se3.max_motion_mm(T, icp.T_target_source, extent) <= se3.max_motion_mm(T, ndt.T_target_source, extent)
+
+
+def weakly_held(
+    icp: StageResult | None, fused: StageResult | None = None, ndt: StageResult | None = None
+) -> str | None:
     """Why the overlap holds the pose weakly, or None: an ICP level found its point-to-plane normal equations near
     rank deficient (`registration.icp.ICPConfig.review_eigen_ratio`; below `degenerate_eigen_ratio` the level also
     holds the free directions with a point-to-point term). The final position along them then rests on few points:
     `make demo`'s gearbox housing, whose overlap is mostly one face, ended 0.15 mm off unflagged before this reason,
-    and of the 64 table 4 pairs of `bench medpnet` none tested below 4e-3."""
+    and of the 64 table 4 pairs of `bench medpnet` none tested below 4e-3. That describes the overlap, so it holds
+    whichever channel the fusion took. Or: ICP's finest level was still moving at its last iteration, and the final
+    pose (`fused`) stayed nearer ICP's than NDT's (`ndt`), so the slide may have carried into it."""
     if icp is None:
         return None
     # "weakly_held" is recorded since the review threshold (2026-12-22); older archived results carry "degenerate".
     levels = [lv for lv in icp.extra.get("levels", []) if lv.get("weakly_held", lv.get("degenerate"))]
     finest = (icp.extra.get("levels") or [{}])[-1]
-    if not levels and icp.converged and finest.get("converged") is False:
+    if not levels and icp.converged and finest.get("converged") is False and _final_follows(icp, fused, ndt):
         # A good fit whose finest level still moves at its last iteration is sliding where the fit is flat: of 288
         # `make demo` pairs (seeds 0 and 1) 17 ended so, and ICP ended past 0.1 mm GT RMS on 14 of them (at 0.014-0.032
-        # mm on the other 3), against 4 of the other 271.
+        # mm on the other 3), against 4 of the other 271. Only where the final pose kept to ICP's: at 200k points with
+        # a robot prior 10 of 160 pairs' ICP slid 0.4-8.7 mm so while NDT and the fusion ended 0.002-0.09 mm off.
         n_iter = icp.iterations[-1] if icp.iterations else 0
         return (
             f"overlap weakly held: ICP's finest level ({finest['voxel_mm']:.2f} mm) was still moving after {n_iter} "
@@ -104,7 +118,7 @@ class RegistrationResult:
             f"coarse pose ambiguous: {coarse.extra['ambiguous']}" if coarse and coarse.extra.get("ambiguous") else None,
             f"visibility: {fused.extra['review']}" if fused and fused.extra.get("review") else None,
             f"fusion: {fused.extra['channels_review']}" if fused and fused.extra.get("channels_review") else None,
-            weakly_held(self.stages.get("icp")),
+            weakly_held(self.stages.get("icp"), self.stages.get("fused"), self.stages.get("ndt")),
         ]
         return "; ".join(r for r in reasons if r) or None
 

@@ -7,7 +7,7 @@ import pytest
 
 from registration import metrics, se3
 from registration.pipeline import PipelineConfig, load_models, register
-from registration.results import STAGES, RegistrationResult
+from registration.results import STAGES, RegistrationResult, weakly_held
 from registration.synthetic import ScannerConfig, make_pair, make_part, scan_views
 from registration.visibility import VisibilityConfig
 
@@ -98,6 +98,10 @@ def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, g
     assert not any(lv["weakly_held"] for lv in icp.extra["levels"])
     assert metrics.rotation_error_deg(res.T_target_source, truth) < 0.5  # registered, not flipped
     assert res.review is not None and "was still moving" in res.review, res.review
+    # Had the fusion taken NDT's pose, ICP's slide would not be in the result: no mark for it.
+    ndt = res.stages["ndt"]
+    assert weakly_held(icp, fused=ndt, ndt=ndt) is None
+    assert "was still moving" in weakly_held(icp, fused=icp, ndt=ndt)
 
 
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
