@@ -65,9 +65,10 @@ def weakly_held(
     rank deficient (`registration.icp.ICPConfig.review_eigen_ratio`; below `degenerate_eigen_ratio` the level also
     holds the free directions with a point-to-point term). The final position along them then rests on few points:
     `make demo`'s gearbox housing, whose overlap is mostly one face, ended 0.15 mm off unflagged before this reason,
-    and of the 64 table 4 pairs of `bench medpnet` none tested below 4e-3. That describes the overlap, so it holds
-    whichever channel the fusion took. Or: ICP's finest level was still moving at its last iteration, and the final
-    pose (`fused`) stayed nearer ICP's than NDT's (`ndt`), so the slide may have carried into it."""
+    and of the 64 table 4 pairs of `bench medpnet` (at 200k points) one level tested below 1e-3, on a cover already
+    marked ambiguous. That describes the overlap, so it holds whichever channel the fusion took. Or: ICP's finest
+    level was still moving at its last iteration, and the final pose (`fused`) stayed nearer ICP's than NDT's
+    (`ndt`), so the slide may have carried into it."""
     if icp is None:
         return None
     # "weakly_held" is recorded since the review threshold (2026-12-22); older archived results carry "degenerate".
