@@ -175,11 +175,15 @@ def _prior_verifier(p: Prepared, config: CoarseConfig, wide: _Verifier):
     return tight if config.prior_verification == "tight" else _BothWays(wide, tight, config.prior_turn_margin_deg)
 
 
+def _level_knn(p: Prepared, voxel: float):
+    """The target level's kNN index at this voxel, once per pair (the prior check and the weak-rotation test)."""
+    return p.cached_clouds(("level_knn", round(voxel, 9)), lambda: knn_index(p.level("target", voxel)[0]))
+
+
 def _voxel_score(p: Prepared, T_target_source: np.ndarray, voxel: float, gate_mm: float) -> tuple[float, float]:
     """(fitness, rmse_mm) of a pose as it stands at a voxel level: what the verifier's ICP reports, without moving."""
-    src, tgt = p.level("source", voxel)[0], p.level("target", voxel)[0]
-    index = p.cached_clouds(("level_knn", round(voxel, 9)), lambda: knn_index(tgt))
-    _, d2 = nearest(index, se3.apply(T_target_source, src))
+    src = p.level("source", voxel)[0]
+    _, d2 = nearest(_level_knn(p, voxel), se3.apply(T_target_source, src))
     inliers = d2[:, 0] <= gate_mm**2
     if not inliers.any():
         return 0.0, float("inf")
@@ -275,7 +279,7 @@ def _weak_rotation(p: Prepared, T_target_source: np.ndarray, voxel: float, confi
         return None
     normals = estimate_normals(tgt, 3.0 * voxel, 20)
     q = se3.apply(T_target_source, src)
-    idx, d2 = nearest(knn_index(tgt), q)
+    idx, d2 = nearest(_level_knn(p, voxel), q)
     # A target point with too few neighbours for a plane has no usable normal: it takes no part.
     keep = (d2[:, 0] <= (2.0 * voxel) ** 2) & np.isfinite(normals[idx[:, 0]]).all(axis=1)
     if keep.sum() < 10:
