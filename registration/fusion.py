@@ -125,12 +125,14 @@ class FusionConfig(Config):
         0.05, ge=0, description="auto polishes when the channels disagree by more than this (largest point motion, mm)"
     )
     # On sparse scans the residual's own minimum sits off the truth (a 10k-point cover: 0.075 -> 0.104 mm polished),
-    # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm). With the robust last pass, 15k was
-    # measured and not kept: on 48 table 4 pairs at 20k points (seeds 40,000+) clean pairs fused within 1 um of the
-    # better channel 13 -> 20 of 24 (median GT error 6.1 -> 1.6 um) and noisy ones 13 -> 14 (median 18 -> 11 um), but
-    # `make demo`'s gearbox pairs of 2026-12-14 (20k points, sigma 0.05 mm, overlaps mostly one face) went from 0.0052
-    # to 0.079 mm (0-1) and from 0.15 to 0.35 mm (1-2): the polish slides along what the face leaves free.
-    polish_min_points: int = Field(50_000, ge=0, description="auto polishes only targets of at least this many points")
+    # on dense ones the edges hold it (a 200k-point cover: 0.68 -> 0.017 mm). 15k, not 50k (where it stood until the
+    # twenty-second session): with ICP's GICP final level and verified start, the filter's residual ranks channels
+    # 0.1-0.3 mm apart on a 20k scan (1-3 mm spacing) by noise, and picked NDT over an ICP 5-10x nearer the truth.
+    # On 288 `make demo` pairs (20k points; seed 0, and seed 1 held out) fused GT error past 0.05 mm 19 -> 10 and
+    # 24 -> 9, past 0.1 mm unmarked 2 -> 0 and 6 -> 2, median 6.4 -> 3.7 and 8.2 -> 4.4 um (164 better, 64 worse
+    # by over 0.1 um; of the 10 worse by over 0.02 mm, 7 are marked for review), +0.09 s a pair on one core.
+    # The last time 15k was measured (ICP without its final GICP level) a demo gearbox slid 0.005 -> 0.079 mm.
+    polish_min_points: int = Field(15_000, ge=0, description="auto polishes only targets of at least this many points")
     # A local refinement: from a pose that fits under half the points (channels run from far off, no overlap) it
     # found nothing and cost 10-50 s at 200k points (the polish's 60 full-resolution iterations).
     polish_min_fitness: float = Field(

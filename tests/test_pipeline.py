@@ -89,9 +89,11 @@ def test_a_prior_the_verification_slides_along_a_face_stands_as_given_and_the_pa
 
 def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, gearbox_pair_icp_slides_unsettled):
     # No level tests below the review's eigenvalue ratio, yet the finest level is still moving at its last iteration:
-    # where the fit is flat along a face, where it stops is not where the data put it.
+    # where the fit is flat along a face, where it stops is not where the data put it. Without the polish (as below
+    # 15k points) the fusion keeps ICP's pose (0.17 mm GT RMS), so the mark must say so.
     source, target, truth, prior = gearbox_pair_icp_slides_unsettled
-    res = register(source, target, config, models, prior_T_target_source=prior)
+    unpolished = config.model_copy(update={"fusion": config.fusion.model_copy(update={"polish_min_points": 50_000})})
+    res = register(source, target, unpolished, models, prior_T_target_source=prior)
     assert res.error is None, res.error
     icp = res.stages["icp"]
     assert icp.converged and not icp.extra["levels"][-1]["converged"]
@@ -102,6 +104,19 @@ def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, g
     ndt = res.stages["ndt"]
     assert weakly_held(icp, fused=ndt, ndt=ndt) is None
     assert "was still moving" in weakly_held(icp, fused=icp, ndt=ndt)
+
+
+def test_the_polish_brings_an_unsettled_icp_in_on_a_20k_scan(config, models, gearbox_pair_icp_slides_unsettled):
+    # The same pair with the defaults: ICP and NDT end 0.1-0.2 mm apart at residuals the filter cannot rank, and the
+    # full-resolution minimum (polish or referee, from 15k points) lands nearer the truth than either channel.
+    source, target, truth, prior = gearbox_pair_icp_slides_unsettled
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    fused = res.stages["fused"].extra
+    assert fused["polish"].get("ran") or fused["referee"].get("ran")
+    gt = {k: metrics.gt_point_rmse_mm(source, res.stages[k].T_target_source, truth) for k in ("icp", "ndt")}
+    final = metrics.gt_point_rmse_mm(source, res.T_target_source, truth)
+    assert final < 0.1 and final < min(gt.values()), (final, gt)
 
 
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
@@ -316,7 +331,9 @@ def test_a_flat_bracket_verified_in_place_stays_there(tmp_path, config, models):
     # `make demo`'s 2026-12-18 bracket (part 2, views 1-2; 20k points, sigma 0.05 mm): the coarse stage kept the robot
     # pose, verified 0.065 mm GT RMS off. ICP's wide first level (point-to-point, 0.04 of the diagonal) slid it 2-5 mm
     # along the plate, NDT ended 0.8 mm off and the fusion blended them to 0.31-1.57 mm, unflagged. From the verified
-    # voxel ICP holds it.
+    # voxel ICP holds it (0.03 mm). The polish (from 15k points) then ends 0.26 mm off: the full-resolution minimum
+    # of this flat plate at 1.1 mm spacing lies there (0.14-0.35 mm with 1-4 associations or 0.5-1.5 spacing gates),
+    # where ICP's finest level still moved after 60 iterations; so the pair must be marked, not passed silently.
     from datetime import date
 
     from registration.synthetic.config import ScannerConfig as Scanner
@@ -337,7 +354,9 @@ def test_a_flat_bracket_verified_in_place_stays_there(tmp_path, config, models):
     gt = pair.gt_T_target_source
     assert metrics.gt_point_rmse_mm(pair.source, res.stages["coarse"].T_target_source, gt) < 0.1
     assert metrics.gt_point_rmse_mm(pair.source, res.stages["icp"].T_target_source, gt) < 0.1
-    assert metrics.gt_point_rmse_mm(pair.source, res.T_target_source, gt) < 0.1
+    final = metrics.gt_point_rmse_mm(pair.source, res.T_target_source, gt)
+    assert final < 0.5
+    assert final < 0.1 or (res.review is not None and "weakly held" in res.review), (final, res.review)
 
 
 def test_fine_start_passes_the_verified_voxel_only_for_a_pose_the_coarse_stage_pinned_down():
