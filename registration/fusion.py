@@ -269,6 +269,18 @@ class FusionConfig(Config):
     split_review_fraction: float = Field(
         0.01, ge=0, description="... 'alike': residuals within this fraction of each other (0: never review)"
     )
+    # On a sparse scan the polish's full-resolution minimum is biased by the target's sampling, and a polish that moves
+    # the fused pose far means it and the channels disagree by many times the precision a pair needs. On 288 `make
+    # demo` pairs (20k points) the 7 polishes that moved the pose 0.8-2.7 mm all ended past 0.1 mm GT RMS (0.15-3.3 mm;
+    # 2 of them marked by nothing else, at 0.15 and 1.24 mm), the largest move on a pair that ended within 0.1 mm was
+    # 0.49 mm. On dense scans the edges hold the minimum: on table 4's 64 pairs at 200k points the polish moved a noisy
+    # cover 0.69 mm onto the truth (0.67 -> 0.021 mm), so the review stays below polish_review_below_points.
+    polish_review_mm: float = Field(
+        0.75, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
+    )
+    polish_review_below_points: int = Field(
+        50_000, ge=0, description="... a target of fewer points than this: where the polish's minimum is biased"
+    )
 
 
 # ---------------------------------------------------------------------------------------------- the MLP
@@ -974,6 +986,18 @@ def _split_review(scores: dict[str, float], disagreement: float, config: FusionC
     )
 
 
+def _polish_review(polish_info: dict, n_target: int, spacing_mm: float, config: FusionConfig) -> str | None:
+    """Why a person should look, where a kept polish moved the fused pose past polish_review_mm on a sparse target."""
+    moved = polish_info.get("moved_mm", 0.0) if polish_info.get("kept") else 0.0
+    sparse = n_target < config.polish_review_below_points
+    if config.polish_review_mm <= 0 or not sparse or moved <= config.polish_review_mm:
+        return None
+    return (
+        f"the full-resolution polish moved the pose {moved:.2f} mm (RMS) from the channels' fusion on a sparse scan "
+        f"({n_target} points, {spacing_mm:.2f} mm spacing): the two estimates disagree, its position may be off"
+    )
+
+
 def _trust_mlp(surface: ResidualSurface, check, blend: np.ndarray, channels: dict, config, disagreement: float):
     """The filter's info for keeping the MLP's blend as it is, or None where the filter should rank: the channels
     are further apart than mlp_trust_below_mm, or the blend's residual is worse than the better channel's by more than
@@ -1175,6 +1199,7 @@ def fuse_transforms(
     # polish ended 0.0010-0.0020 mm from the truth, the symmetric one 0.0012-0.0035.
     both_ways = config.polish_symmetric and target_is_scan
     T, polish_info = _polish(source, target, T, valid, surface, check, config, disagreement, extent, both_ways)
+    polish_review = _polish_review(polish_info, len(target), surface.spacing_mm, config)
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     best_fit = max(float(icp.fitness), float(ndt.fitness))
     converged = bool(
@@ -1221,5 +1246,6 @@ def fuse_transforms(
             "polish": polish_info,
             "ruled_out": dict(ruled_out),
             **({"channels_review": split_review} if split_review else {}),
+            **({"polish_review": polish_review} if polish_review else {}),
         },
     )

@@ -26,6 +26,12 @@ def demo_gearbox_pair(seed: int, k: int = 1):
 
 
 @pytest.fixture(scope="session")
+def gearbox_pair_the_polish_moves_far():
+    """The held-out production day 2026-12-10 (seed 1): SYN139960-00000, views 2 -> 1."""
+    return demo_gearbox_pair(139_960)
+
+
+@pytest.fixture(scope="session")
 def gearbox_pair_on_one_face():
     """The production day 2026-12-14 (seed 0): SYN39964-00000, views 2 -> 1."""
     return demo_gearbox_pair(39_964)

@@ -117,6 +117,24 @@ def test_the_polish_brings_an_unsettled_icp_in_on_a_20k_scan(config, models, gea
     gt = {k: metrics.gt_point_rmse_mm(source, res.stages[k].T_target_source, truth) for k in ("icp", "ndt")}
     final = metrics.gt_point_rmse_mm(source, res.T_target_source, truth)
     assert final < 0.1 and final < min(gt.values()), (final, gt)
+    assert "polish moved" not in (res.review or "")  # it moved the pose 0.2 mm, onto the truth
+
+
+def test_a_polish_that_moves_a_sparse_pose_far_marks_the_pair(config, models, gearbox_pair_the_polish_moves_far):
+    # A held-out demo gearbox housing (20k points, 3.3 mm spacing): ICP 0.36 mm off, NDT 1.18 mm, and the polish moves
+    # the fused pose 2.4 mm to 1.2 mm off, with no other reason to look. On a sparse scan the polish's minimum and
+    # the channels that far apart are two estimates that disagree: the pair must not pass silently.
+    source, target, truth, prior = gearbox_pair_the_polish_moves_far
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    polish = res.stages["fused"].extra["polish"]
+    assert polish["ran"] and polish["kept"] and polish["moved_mm"] > config.fusion.polish_review_mm
+    assert res.review is not None and "the full-resolution polish moved the pose" in res.review, res.review
+    # The same move on a dense scan (the edges hold the minimum there) or with the review off: no mark.
+    from registration.fusion import _polish_review
+
+    assert _polish_review(polish, 200_000, 0.3, config.fusion) is None
+    assert _polish_review(polish, len(target), 3.3, config.fusion.model_copy(update={"polish_review_mm": 0})) is None
 
 
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
