@@ -141,10 +141,6 @@ class _Verifier:
             coarse_correspondence_factor=config.verify_distance_voxels if tight else 5.0,
             correspondence_factor=config.verify_distance_voxels,
             max_iterations=config.verify_iterations,
-            # Short at both levels: the channels' finest-level budget (ICPConfig.final_max_iterations, 60) would
-            # otherwise apply to this last voxel level and let a hypothesis walk along a weakly held direction (a
-            # 200k gearbox housing's robot pose, 2 deg off, went 38 deg off and its flip won).
-            final_max_iterations=None,
             min_fitness=config.min_fitness,
         )
 
