@@ -278,6 +278,21 @@ def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
     assert metrics.rotation_error_deg(flip.T_target_source, p.T_target_source) > 170.0 and not flip.extra["ambiguous"]
 
 
+def test_the_finalists_are_rescored_in_place():
+    # `bench coarse`'s uniform-SO(3) pair 105 at the scanner's density (a 682 mm gearbox housing, 200k points a view):
+    # the hypotheses' short ICP, even from the exact truth, ends 29 mm (4 % of the part) along its height. The finer
+    # re-score's wide point-to-point first level (a 5-voxel gate) then walked it a further 130 mm, to dense fitness
+    # 0.34, and the 180 deg flip (0.74) won unflagged in a run where RANSAC's pose was the flip (its thread timing
+    # decides); refined in place (point-to-plane within 2 fine voxels) the truth's finalist keeps 0.63.
+    from bench.coarse import TEST_SEED
+    from registration.coarse.stage import fine_score
+
+    p = make_pair(TEST_SEED + 10_105, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    in_place, _ = fine_score(p.source, p.target, p.T_target_source)
+    walked, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(rescore_verification="wide"))
+    assert in_place > 0.55 and walked < 0.45, (in_place, walked)
+
+
 def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
     # `bench coarse`'s uniform-SO(3) pair 19 at the scanner's density (a pump body, 200k points a view): the network,
     # RANSAC and the principal frames all verify to poses outside the fine stage's basin (the network's 21 deg off

@@ -43,6 +43,23 @@ class CoarseConfig(Config):
     include_centroid: bool = True
     verify_points: int = Field(2500, ge=100, description="downsampled target size for verification (sets the voxel)")
     verify_iterations: int = Field(15, ge=1, description="ICP iterations per verification level (two levels)")
+    # The hypotheses' verification stays short at both levels: 60 at its last level (what it inherited from the
+    # channels' ICPConfig.final_max_iterations from 56829c5 on) walked a 200k gearbox housing's robot pose, 2 deg off,
+    # 38 deg along what the overlap leaves free, and its flip won. The finer re-score of the finalists keeps a longer
+    # last level: at 15 it slid the demo gearbox housing's kept robot pose (2026-12-18, views 1-2) from 0.73 to 6.1 mm.
+    rescore_final_iterations: int = Field(
+        60, ge=1, description="ICP iterations at the last level of the finalists' finer re-score"
+    )
+    # The finalists are already verified: their finer re-score refines them in place. Its wide first level (the
+    # hypotheses', a 5-voxel point-to-point gate) walked a 682 mm gearbox housing's truth a further 130 mm (bench
+    # coarse's 200k pair 105), and its 180 deg flip won unflagged. A robot pose keeps the wide re-score: in place, the
+    # demo gearbox housing's kept prior (2026-12-18, views 1-2) ended 1.6 mm off, where the wide re-score takes it to
+    # 0.16 mm; the dense fitness, along the face that overlap leaves free, cannot tell the two apart.
+    rescore_verification: Literal["wide", "tight"] = Field(
+        "tight",
+        description="the finer re-score's and the stalled refinement's ICP: the hypotheses' (a wide first level) or "
+        "point-to-plane only",
+    )
     verify_distance_voxels: float = Field(2.0, gt=0, description="inlier distance of the verified fitness (voxels)")
     min_fitness: float = Field(0.3, ge=0, le=1, description="below this the stage reports not converged")
     # A robot pose is a degree or two and a few mm off, and about a near-round part's bore the geometry barely holds
@@ -128,7 +145,15 @@ class _Verifier:
     Every hypothesis shares one prepared pair, so the voxel levels and their normals are built once, not per guess.
     """
 
-    def __init__(self, prepared: Prepared, config: CoarseConfig, voxel: float | None = None, tight: bool = False):
+    def __init__(
+        self,
+        prepared: Prepared,
+        config: CoarseConfig,
+        voxel: float | None = None,
+        tight: bool = False,
+        final_iterations: int | None = None,
+    ):
+        """`final_iterations`: the last level's ICP iterations (None = config.verify_iterations, as the first)."""
         self.voxel = voxel or pair_voxel_mm(prepared.target, config.verify_points)
         self.prepared = prepared
         self.icp = ICPConfig(
@@ -141,6 +166,7 @@ class _Verifier:
             coarse_correspondence_factor=config.verify_distance_voxels if tight else 5.0,
             correspondence_factor=config.verify_distance_voxels,
             max_iterations=config.verify_iterations,
+            final_max_iterations=final_iterations or config.verify_iterations,
             min_fitness=config.min_fitness,
         )
 
@@ -231,9 +257,9 @@ def fine_score(
     p = prepare(source, target, None)
     verify = _Verifier(p, config)
     T, _, _ = verify(np.asarray(T_target_source, dtype=np.float64))
-    fine_voxel = verify.voxel / config.fine_factor
-    T, _, rmse = _Verifier(p, config, voxel=fine_voxel)(T)
-    return p.dense_fitness(T, config.dense_gate_spacings * p.spacing_mm, config.dense_points), rmse
+    gate = config.dense_gate_spacings * p.spacing_mm
+    _, _, rmse, dense = _rescorer(p, config, verify.voxel / config.fine_factor, gate, _in_place(config))(T)
+    return dense, rmse
 
 
 def _violation(h: dict) -> float:
@@ -390,14 +416,15 @@ def _decide(
         ]  # fmt: skip
         timings["dense_screen"] = timings.get("dense_screen", 0.0) + time.perf_counter() - t
     if len(groups) > 1 and config.fine_factor > 1:
-        fine = _Verifier(p, config, voxel=fine_voxel)
+        fine = _rescorer(p, config, fine_voxel, gate, tight=_in_place(config))
+        fine_prior = _rescorer(p, config, fine_voxel, gate, tight=False)
         t = time.perf_counter()
         runs = 0
         for T_g, members in groups:
             done = next((h for h in members if "dense_fitness" in h), None)
             if done is None:
-                T_f, f_fit, f_rmse = fine(T_g)
-                dense = p.dense_fitness(T_f, gate, config.dense_points)
+                rescore = fine_prior if any(h["name"] == "prior" for h in members) else fine
+                T_f, f_fit, f_rmse, dense = rescore(T_g)
                 if dense < config.converged_dense_ratio * f_fit and config.stalled_refine_spacings > 0:
                     T_f, f_fit, f_rmse, dense = _refine_stalled(
                         p, config, fine_voxel, T_f, (f_fit, f_rmse, dense), gate
@@ -462,6 +489,21 @@ def _decide(
     return best, ambiguous
 
 
+def _in_place(config: CoarseConfig) -> bool:
+    return config.rescore_verification == "tight"
+
+
+def _rescorer(p: Prepared, config: CoarseConfig, fine_voxel: float, gate: float, tight: bool):
+    """The finalists' finer re-score: pose -> (pose, fitness, rmse_mm, dense fitness)."""
+    fine = _Verifier(p, config, voxel=fine_voxel, tight=tight, final_iterations=config.rescore_final_iterations)
+
+    def rescore(T: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+        T_f, fitness, rmse = fine(T)
+        return T_f, fitness, rmse, p.dense_fitness(T_f, gate, config.dense_points)
+
+    return rescore
+
+
 def _refine_stalled(p: Prepared, config: CoarseConfig, fine_voxel: float, T_f: np.ndarray, scores: tuple, gate: float):
     """A finalist whose short ICP stalled (dense fitness far below its fine fitness), taken on at about a point
     spacing and scored again at the fine voxel; its first scores stand unless that pairs more raw points.
@@ -471,10 +513,13 @@ def _refine_stalled(p: Prepared, config: CoarseConfig, fine_voxel: float, T_f: n
     ~1 s at 200k points, on 3 of 224 pairs (uniform SO(3) and 60 deg per axis).
     """
     deep = _Verifier(p, config.model_copy(update={"verify_iterations": 2 * config.verify_iterations}),
-                     voxel=config.stalled_refine_spacings * p.spacing_mm)  # fmt: skip
+                     voxel=config.stalled_refine_spacings * p.spacing_mm, tight=_in_place(config),
+                     final_iterations=config.rescore_final_iterations)  # fmt: skip
     T_d, _, _ = deep(T_f)
-    # Scored in place (point-to-plane within 2 fine voxels): the fine verifier's wide first level walks it back.
-    T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine_voxel, tight=True)(T_d)
+    # Scored in place (point-to-plane within 2 fine voxels), whatever rescore_verification says: a wide first level
+    # walks it back.
+    T_d, fit_d, rmse_d = _Verifier(p, config, voxel=fine_voxel, tight=True,
+                                   final_iterations=config.rescore_final_iterations)(T_d)  # fmt: skip
     dense_d = p.dense_fitness(T_d, gate, config.dense_points)
     return (T_d, fit_d, rmse_d, dense_d) if dense_d > scores[2] else (T_f, *scores)
 
