@@ -327,6 +327,56 @@ class _DegenerateAwarePlaneICP(_PlaneGICP):
         return self._evaluate(T)
 
 
+class _SeenPlaneICP(_DegenerateAwarePlaneICP):
+    """Point-to-plane ICP that pairs only the source points `keep(posed points)` allows, tested again every `remask`
+    iterations: a source point the target's sensor could not have seen has no partner, and within the gate its
+    nearest target point only pulls it (the classic overlap-boundary bias of ICP)."""
+
+    def __init__(self, source, target, max_dist: float, half_extent_mm: float, keep, remask: int,
+                 index: KnnIndex | None = None):  # fmt: skip
+        super().__init__(source, target, max_dist, "tukey", half_extent_mm, 0.0, 0.0, index)
+        self.keep, self.remask = keep, remask
+        self.mask = np.ones(len(self.p), dtype=bool)
+
+    def _match(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        q, ok, idx = super()._match(T)
+        return q, ok & self.mask, idx
+
+    def run(self, T: np.ndarray, iterations: int, kernel_k: float, tol_mm: float = 0.0) -> _Result:
+        """As the parent's; stops once `remask` iterations move no point more than tol_mm."""
+        T = np.asarray(T, dtype=np.float64).copy()
+        for start in range(0, iterations, self.remask):
+            self.mask = np.asarray(self.keep(se3.apply(T, self.p)), dtype=bool)
+            T_new = super().run(T, min(self.remask, iterations - start), kernel_k).transformation
+            moved = se3.max_motion_mm(T, T_new, 2.0 * self.L)
+            T = T_new
+            if moved < tol_mm:
+                break
+        return self._evaluate(T)
+
+
+def seen_point_to_plane(
+    p: Prepared, T_target_source: np.ndarray, voxels_mm: list[float], keep, gate_voxels: float = 2.0,
+    iterations: int = 30, remask: int = 3, tolerance: float = 0.01,
+) -> np.ndarray:  # fmt: skip
+    """Point-to-plane ICP over voxel levels (coarse to fine) pairing only the source points `keep` allows at their
+    current pose (`keep`: (n, 3) posed points -> (n,) bool, e.g. RangeImage.seen); the gate and the Tukey kernel
+    are `gate_voxels` level voxels, and a level ends when `remask` iterations move no point `tolerance` voxels. The
+    refined pose; the start where a level's system is singular."""
+    T = np.asarray(T_target_source, dtype=np.float64).copy()
+    config = ICPConfig()
+    for voxel in voxels_mm:
+        src, tgt, _ = _level_clouds(p, voxel, False, config, None, False)
+        index = p.cached_clouds(("knn", id(tgt)), lambda tgt=tgt: knn_index(np.asarray(tgt.points)))
+        gate = gate_voxels * voxel
+        icp = _SeenPlaneICP(src, tgt, gate, p.extent_mm / 2, keep, remask, index=index)
+        try:
+            T = icp.run(T, iterations, gate, tolerance * voxel).transformation
+        except np.linalg.LinAlgError:  # too few pairs left to hold six directions
+            return np.asarray(T_target_source, dtype=np.float64).copy()
+    return T
+
+
 def _vector6_to_T(x: np.ndarray) -> np.ndarray:
     """Open3D's TransformVector6dToMatrix4d: R = Rz(x2) Ry(x1) Rx(x0), then the translation x3..5."""
     deg = np.degrees(x[:3])

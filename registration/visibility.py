@@ -121,6 +121,17 @@ class RangeImage:
     def _pixels(self, uv: np.ndarray) -> np.ndarray:
         return np.floor((uv - self.lo) / self.pixel).astype(np.int64)
 
+    def seen(self, points: np.ndarray, depth_tol_mm: float) -> np.ndarray:
+        """Which points the sensor could have returned: on a pixel with a return and not behind the nearest return
+        of its 3x3 neighbourhood by more than `depth_tol_mm` (what is occluded there, or off the scan, has no
+        partner in the target). Strict on sloped faces, where that return is nearer than the surface on the ray."""
+        uv, depth = self._project(points)
+        ij = self._pixels(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0))
+        h, w = self.shape
+        in_image = (depth > 0) & (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < h) & (ij[:, 1] < w)
+        r_target = np.where(in_image, self.range_mm[np.clip(ij[:, 0], 0, h - 1), np.clip(ij[:, 1], 0, w - 1)], np.inf)
+        return np.isfinite(r_target) & (np.linalg.norm(points, axis=1) <= r_target + depth_tol_mm)
+
     def violations(
         self,
         T_target_source: np.ndarray,

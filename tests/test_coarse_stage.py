@@ -201,15 +201,20 @@ def test_the_dense_fitness_keeps_the_truth_a_quarter_turn_out_fits_at_the_verifi
 def test_a_finalist_that_stopped_short_is_refined_or_ranked_by_fine_fitness_and_flagged():
     # A table 4 flat cover (seed 10,022, 200k points): the truth's hypotheses verify to a pose 8.7 deg off that fits
     # 0.82 at the fine voxel but 0.33 at a point spacing, its clean 180 deg flip 0.78 and 0.83. Refined at a point
-    # spacing the stalled pose comes to 1.7 deg and out-pairs the flip (0.86 against 0.83, close enough to be flagged).
+    # spacing the stalled pose comes to 1.5 deg and out-pairs the flip (0.866 against 0.828, close enough to be
+    # flagged); refined on what the target's sensor could see as well (the default), to 0.04 deg and 0.917, and the
+    # flip is no rival. (The weak-rotation check may still flag this flat cover: it sits at its threshold.)
     p = _table4_pair(10_022)
     r = coarse_align(p.source, p.target, CoarseConfig())
-    assert r.extra["timings"]["stalled_refines"] >= 1
-    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 3.0
-    assert r.extra["ambiguous"] and "flip" in r.extra["ambiguous"]
-    # Without the refinement the dense fitness cannot rank a pose that has not converged: the fine fitness does,
+    assert r.extra["timings"]["stalled_refines"] >= 1 and r.extra["timings"]["seen_refines_kept"] >= 1
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 0.5
+    assert "flip" not in (r.extra["ambiguous"] or "")
+    stalled_only = coarse_align(p.source, p.target, CoarseConfig(seen_refine=False))
+    assert metrics.rotation_error_deg(stalled_only.T_target_source, p.T_target_source) < 3.0
+    assert stalled_only.extra["ambiguous"] and "flip" in stalled_only.extra["ambiguous"]
+    # Without either refinement the dense fitness cannot rank a pose that has not converged: the fine fitness does,
     # and the pose is flagged for review (the fine channels take this one to the truth).
-    stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
+    stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0, seen_refine=False))
     assert metrics.rotation_error_deg(stalled.T_target_source, p.T_target_source) < 10.0
     assert stalled.extra["ambiguous"] and "could not be ranked" in stalled.extra["ambiguous"]
 
@@ -269,12 +274,16 @@ def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
     # Ranked: no "could not be ranked". The weak-rotation check, a separate one, sits at its threshold on this flat
     # cover: a 10 deg turn moved the fit by 0.84 voxels (threshold 0.9) on one machine and unflagged it on another.
     assert "could not be ranked" not in (r.extra["ambiguous"] or "")
-    # Without the refinement the stalled pose is ranked by its fine fitness and flagged (the fine stage takes it
-    # from 5 deg); at converged_dense_ratio 0.7 as well, the flip came back unflagged.
-    stalled = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
+    # The seen refinement alone (next tests) takes it to the truth too, 0.03 deg off. Without either, the stalled pose
+    # is ranked by its fine fitness and flagged (the fine stage takes it from 5 deg); at converged_dense_ratio 0.7 as
+    # well, the flip came back unflagged.
+    seen = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0))
+    assert metrics.rotation_error_deg(seen.T_target_source, p.T_target_source) < 0.5 and not seen.extra["ambiguous"]
+    neither = CoarseConfig(stalled_refine_spacings=0, seen_refine=False)
+    stalled = coarse_align(p.source, p.target, neither)
     assert metrics.rotation_error_deg(stalled.T_target_source, p.T_target_source) < 10.0
     assert stalled.extra["ambiguous"] and "could not be ranked" in stalled.extra["ambiguous"]
-    flip = coarse_align(p.source, p.target, CoarseConfig(stalled_refine_spacings=0, converged_dense_ratio=0.7))
+    flip = coarse_align(p.source, p.target, neither.model_copy(update={"converged_dense_ratio": 0.7}))
     assert metrics.rotation_error_deg(flip.T_target_source, p.T_target_source) > 170.0 and not flip.extra["ambiguous"]
 
 
@@ -288,9 +297,34 @@ def test_the_finalists_are_rescored_in_place():
     from registration.coarse.stage import fine_score
 
     p = make_pair(TEST_SEED + 10_105, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
-    in_place, _ = fine_score(p.source, p.target, p.T_target_source)
-    walked, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(rescore_verification="wide"))
+    # Without the seen refinement (next test), which takes both to the truth's 0.87.
+    in_place, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(seen_refine=False))
+    walked, _ = fine_score(p.source, p.target, p.T_target_source,
+                           CoarseConfig(rescore_verification="wide", seen_refine=False))  # fmt: skip
     assert in_place > 0.55 and walked < 0.45, (in_place, walked)
+
+
+def test_a_finalist_is_refined_on_what_the_target_could_see():
+    # `bench coarse`'s uniform-SO(3) pairs 95 (a 221 mm gearbox housing) and 39 (a manifold) at the scanner's density.
+    # The verification's ICP slides the truth 6.5 mm along the housing's height (dense fitness 0.59 against the
+    # truth's 0.855): the source points the target's sensor could not see pair with the nearest target points and
+    # pull, and the fine re-score stays there. Refined pairing only what the target's range image could have
+    # returned, it ends at the truth's dense fitness. On the manifold the truth's slid finalist lost to its 180 deg
+    # flip (0.82); refined, it wins (0.886).
+    from bench.coarse import TEST_SEED
+    from registration.coarse.stage import fine_score
+
+    p = make_pair(TEST_SEED + 10_095, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    slid, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(seen_refine=False))
+    seen, _ = fine_score(p.source, p.target, p.T_target_source)
+    assert slid < 0.65 and seen > 0.84, (slid, seen)
+
+    p = make_pair(TEST_SEED + 10_039, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0
+    assert r.extra["timings"]["seen_refines_kept"] >= 1
+    flip = coarse_align(p.source, p.target, CoarseConfig(seen_refine=False))
+    assert metrics.rotation_error_deg(flip.T_target_source, p.T_target_source) > 170.0
 
 
 def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():

@@ -44,6 +44,21 @@ def test_a_pose_beside_the_silhouette_is_background(scan_pair):
     assert v.background + v.outside > 0.1
 
 
+def test_what_the_sensor_could_see(scan_pair):
+    p, spacing, image, _ = scan_pair
+    # The test compares a point with the nearest return of its 3x3 pixel neighbourhood (4.5 spacings): on this oblique
+    # view's sloped faces the target's own points lie up to ~10 spacings behind that. The same points pushed 25
+    # spacings further along their rays are behind its surface (occluded), and beside the silhouette is off the scan.
+    assert image.seen(p.target, 10.0 * spacing).mean() > 0.9
+    rays = p.target / np.linalg.norm(p.target, axis=1, keepdims=True)
+    assert image.seen(p.target + 25.0 * spacing * rays, 10.0 * spacing).mean() < 0.01
+    assert image.seen(p.target + 5.0 * spacing * rays, 1.0 * spacing).mean() < 0.01
+    ray = rays.mean(axis=0) / np.linalg.norm(rays.mean(axis=0))
+    side = np.cross(ray, [0.0, 0.0, 1.0] if abs(ray[2]) < 0.9 else [1.0, 0.0, 0.0])
+    beside = p.target + 2.0 * np.ptp(p.target, axis=0).max() * side / np.linalg.norm(side)
+    assert not image.seen(beside, 10.0 * spacing).any()
+
+
 def test_a_cloud_around_the_origin_is_not_a_scan():
     rng = np.random.default_rng(0)
     sphere = rng.normal(size=(5000, 3))

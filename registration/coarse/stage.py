@@ -16,10 +16,10 @@ from registration import se3
 from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
 from registration.coarse.model import CoarseModel, HeadConfig, load_coarse_model
 from registration.config import Config
-from registration.icp import ICPConfig, align_prepared
+from registration.icp import ICPConfig, align_prepared, seen_point_to_plane
 from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare
 from registration.results import StageResult
-from registration.visibility import VisibilityConfig, pose_violation
+from registration.visibility import VisibilityConfig, pose_violation, scan_view
 
 
 class CoarseConfig(Config):
@@ -112,6 +112,19 @@ class CoarseConfig(Config):
     stalled_refine_spacings: float = Field(
         1.5, ge=0, description="a stalled finalist is refined at this voxel (point spacings) and re-scored; 0 = off"
     )
+    # A finalist's short ICP slides along what its overlap leaves free: the source points the target's sensor could
+    # not see (its far side, past the target's edge) pair with the nearest target points within the gate and pull.
+    # From the exact truth the verification ended 6.5 mm (a 221 mm gearbox housing, 200k points a view) and 29 mm
+    # (946 mm) off along the part's height, dense fitness 0.59 and 0.50 against the truth's 0.86 and 0.87, and the
+    # fine re-score stays there whatever its kernel. Pairing only the source points the target's range image could
+    # have returned takes both from there to 0.05 and 0.7 mm (dense 0.86, 0.88). Kept only where it fits densest.
+    seen_refine: bool = Field(
+        True, description="without a robot pose, refine each finalist pairing only what the target's sensor could see"
+    )
+    seen_depth_voxels: float = Field(
+        0.5, gt=0, description="a point further behind the target's range image than this (voxels) is unseen"
+    )
+    seen_iterations: int = Field(30, ge=1, description="the seen refinement's iterations per fine voxel level")
     dense_screen_margin: float = Field(
         0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
     )
@@ -132,6 +145,13 @@ class CoarseConfig(Config):
         1,
         ge=0,
         description="when the pick is ambiguous or ruled out: network passes from 23 quarter-turn starts (0 = off)",
+    )
+    # A pick that overlaps little at the verification voxel may be the best of poses that are all wrong: on a 6k-point
+    # uniform-SO(3) cover every first hypothesis verified to 0.69-0.74 and was a quarter turn or a flip off, the flip
+    # (0.648) was picked unflagged, and the network from a quarter-turn start found the truth (0.880). Every right
+    # pick of 160 at 6k that the rescue did not decide verified at 0.671 or more (5 % of them below 0.85).
+    rescue_below_fitness: float = Field(
+        0.7, ge=0, le=1, description="the rescue also runs when the pick verified below this fitness"
     )
 
 
@@ -258,8 +278,17 @@ def fine_score(
     verify = _Verifier(p, config)
     T, _, _ = verify(np.asarray(T_target_source, dtype=np.float64))
     gate = config.dense_gate_spacings * p.spacing_mm
-    _, _, rmse, dense = _rescorer(p, config, verify.voxel / config.fine_factor, gate, _in_place(config))(T)
-    return dense, rmse
+    fine_voxel = verify.voxel / config.fine_factor
+    scores = _rescorer(p, config, fine_voxel, gate, _in_place(config))(T)
+    seen = _seen_refiner(p, config, verify.voxel)
+    if seen is not None:
+        scores = _denser(p, config, seen(scores[0]), fine_voxel, gate, scores)
+    return scores[3], scores[2]
+
+
+def _verified_fitness(h: dict) -> float:
+    """A hypothesis's fitness as the verification scored it (the decision's pick carries its fine fitness there)."""
+    return h.get("verified_fitness", h["fitness"])
 
 
 def _violation(h: dict) -> float:
@@ -418,6 +447,11 @@ def _decide(
     if len(groups) > 1 and config.fine_factor > 1:
         fine = _rescorer(p, config, fine_voxel, gate, tight=_in_place(config))
         fine_prior = _rescorer(p, config, fine_voxel, gate, tight=False)
+        # Not with a robot pose: it settles what a slide leaves open, and on `make demo`'s pairs (20k points, all with
+        # one) refining the finalists out-scored a kept prior with other finalists (a rescue, 3 -> 10 s a pair) and
+        # moved a kept prior's start so the fine stage ended 16 um off instead of 2.
+        with_prior = any(h["name"] == "prior" for h in hypotheses)
+        seen = _seen_refiner(p, config, voxel) if target_is_scan and not with_prior else None
         t = time.perf_counter()
         runs = 0
         for T_g, members in groups:
@@ -430,6 +464,11 @@ def _decide(
                         p, config, fine_voxel, T_f, (f_fit, f_rmse, dense), gate
                     )
                     timings["stalled_refines"] = timings.get("stalled_refines", 0) + 1
+                if seen is not None:
+                    t_seen, scores = time.perf_counter(), (T_f, f_fit, f_rmse, dense)
+                    T_f, f_fit, f_rmse, dense = _denser(p, config, seen(T_f), fine_voxel, gate, scores)
+                    timings["seen_refines_kept"] = timings.get("seen_refines_kept", 0) + (T_f is not scores[0])
+                    timings["seen_refine"] = timings.get("seen_refine", 0.0) + time.perf_counter() - t_seen
                 done = {"fine_fitness": f_fit, "fine_rmse_mm": f_rmse, "fine_T_target_source": se3.as_list(T_f),
                         "dense_fitness": dense}  # fmt: skip
                 runs += 1
@@ -470,8 +509,8 @@ def _decide(
             least = min(_violation(h) for h in tied)
             tied = [h for h in tied if _violation(h) <= least + config.visibility_tie_margin]
             best = min(tied, key=lambda h: h["fine_rmse_mm"])
-        best = {**best, "fitness": best["fine_fitness"], "rmse_mm": best["fine_rmse_mm"],
-                "T_target_source": best["fine_T_target_source"]}  # fmt: skip
+        best = {**best, "verified_fitness": best["fitness"], "fitness": best["fine_fitness"],
+                "rmse_mm": best["fine_rmse_mm"], "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
         best, unconverged = _leader(hypotheses), False  # the screen never drops the leader's pose
     ambiguous = None
@@ -502,6 +541,31 @@ def _rescorer(p: Prepared, config: CoarseConfig, fine_voxel: float, gate: float,
         return T_f, fitness, rmse, p.dense_fitness(T_f, gate, config.dense_points)
 
     return rescore
+
+
+def _seen_refiner(p: Prepared, config: CoarseConfig, voxel: float):
+    """pose -> the pose refined at the fine voxels pairing only the source points the target's range image could
+    have returned (CoarseConfig.seen_refine); None when off or the target is not a raw scan in its sensor frame."""
+    view = scan_view(p, config.visibility) if config.seen_refine else None
+    if view is None:
+        return None
+    image, tol, fine_voxel = view[0], config.seen_depth_voxels * voxel, voxel / config.fine_factor
+    levels = [2.0 * fine_voxel, fine_voxel]
+
+    def refine(T: np.ndarray) -> np.ndarray:
+        return seen_point_to_plane(p, T, levels, lambda q: image.seen(q, tol), config.verify_distance_voxels,
+                                   config.seen_iterations)  # fmt: skip
+
+    return refine
+
+
+def _denser(p: Prepared, config: CoarseConfig, T: np.ndarray, fine_voxel: float, gate: float, scores: tuple) -> tuple:
+    """(pose, fine fitness, fine rmse_mm, dense fitness) of T where it pairs more raw points than `scores` (the same
+    four of the pose it was refined from), else `scores`."""
+    dense = p.dense_fitness(T, gate, config.dense_points)
+    if dense <= scores[3]:
+        return scores
+    return (T, *_voxel_score(p, T, fine_voxel, config.verify_distance_voxels * fine_voxel), dense)
 
 
 def _refine_stalled(p: Prepared, config: CoarseConfig, fine_voxel: float, T_f: np.ndarray, scores: tuple, gate: float):
@@ -626,7 +690,7 @@ def coarse_align(
         config.rescue_passes
         and config.use_network
         and best["name"] != "prior"
-        and (ambiguous or _ruled_out(best, config))
+        and (ambiguous or _ruled_out(best, config) or _verified_fitness(best) < config.rescue_below_fitness)
     ):
         # The network is trained to 60 deg; from the 23 other quarter-turn starts of the source it covers SO(3)
         # (no rotation is more than 63 deg from one). RANSAC and the principal frames give the same few poses
