@@ -134,7 +134,8 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     is further than `prior_max_rotation_deg` from it and the prior verified in place (its short ICP moved it less
     than that) with at least `prior_min_fitness_ratio` of the winner's fitness, and also when the winner is further
     than `prior_agree_deg` from it on those terms. A winner within `prior_agree_deg` of the prior is what the robot
-    reports: it stays, no longer ambiguous.
+    reports: it stays, no longer ambiguous; so does one within that of the prior as given where the prior's own
+    verification turned it further than that.
 
     A one-sided scan of a near-symmetric part fits its flip as well (measured: 180 deg off at the same fitness
     against a CAD model) or better (a quarter turn of a pump body); geometry cannot tell them apart, the robot pose
@@ -153,9 +154,23 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     prior_rmse = float(prior["fine_rmse_mm"] if rescored else prior["rmse_mm"])
     gate = config.prior_max_rotation_deg
     # A prior verifies in place: its short ICP moved it by about the robot's error, not off to another fit.
-    moved = se3.geodesic_rotation_error_deg(T_prior[:3, :3], se3.from_list(prior["T_initial"])[:3, :3])
+    R_given = se3.from_list(prior["T_initial"])[:3, :3]
+    moved = se3.geodesic_rotation_error_deg(T_prior[:3, :3], R_given)
     apart = se3.geodesic_rotation_error_deg(coarse.T_target_source[:3, :3], T_prior[:3, :3])
+    agree = se3.geodesic_rotation_error_deg(coarse.T_target_source[:3, :3], R_given)  # the winner from the robot's
     fits = prior_fitness >= config.prior_min_fitness_ratio * coarse.fitness
+    if moved > config.prior_agree_deg and agree <= config.prior_agree_deg:
+        # The prior's verification turned it off what the robot reported and the winner is where the robot says: the
+        # winner is the robot's pose, verified. (A held-out `make demo` pump body, 20k points: the robot pose 0.05 deg
+        # off verified to 24.7 deg, within the fitness slack of the winner, the truth 0.03 deg off; keeping the slid
+        # prior left the pair 48 mm GT RMS off.)
+        if coarse.extra.get("ambiguous"):
+            coarse.extra["ambiguous"] = None
+        coarse.message += (
+            f"; the robot-pose prior agrees ({agree:.1f} deg from the chosen pose; its own verification turned it"
+            f" {moved:.0f} deg)"
+        )
+        return
     if prior_fitness >= coarse.fitness - config.prior_fitness_slack:
         why = f"within {config.prior_fitness_slack} of the best"
     elif gate is not None and moved <= gate and fits and apart > min(gate, config.prior_agree_deg):

@@ -7,15 +7,15 @@ import pytest
 from registration import se3
 
 
-def demo_gearbox_pair(seed: int, k: int = 1):
+def demo_gearbox_pair(seed: int, k: int = 1, part: int = 0):
     """`make demo`'s gearbox housing (part 0 of a day's seed, 3 parts x 3 views at 20k points), views k + 1 -> k:
     overlaps that are mostly one face, so point-to-plane holds only four of the six degrees of freedom there.
-    Returns (source, target, T_target_source truth, the robot's T_target_source)."""
+    Returns (source, target, T_target_source truth, the robot's T_target_source). `part`: another of the day's parts."""
     from registration.synthetic.config import ScannerConfig, SynthConfig
     from registration.synthetic.dataset import synth_part
 
     cfg = SynthConfig(parts=3, views=3, seed=seed, scanner=ScannerConfig(n_points=20_000, noise_mm=0.05))
-    sp = synth_part(cfg, 0)
+    sp = synth_part(cfg, part)
     target, source = sp.views[k], sp.views[k + 1]
 
     def robot(v):
@@ -42,6 +42,13 @@ def gearbox_pair_the_verifier_slides():
     """The production day 2026-12-18 (seed 0): SYN39968-00000, views 2 -> 1, where the coarse verifier's short ICP
     slides even the exact truth 14.5 mm along the face."""
     return demo_gearbox_pair(39_968)
+
+
+@pytest.fixture(scope="session")
+def pump_pair_whose_prior_verification_turns():
+    """The held-out production day 2026-12-03 (seed 2): SYN239953-00001 (a pump body), views 1 -> 0, where the coarse
+    verifier's short ICP turns the robot pose (0.05 deg off) 25 deg."""
+    return demo_gearbox_pair(239_953, k=0, part=1)
 
 
 @pytest.fixture(scope="session")

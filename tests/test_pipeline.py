@@ -87,6 +87,25 @@ def test_a_prior_the_verification_slides_along_a_face_stands_as_given_and_the_pa
     assert res.review is not None and "overlap weakly held" in res.review, res.review
 
 
+def test_a_winner_where_the_robot_says_stays_when_the_priors_verification_turned_it(
+    config, models, pump_pair_whose_prior_verification_turns
+):
+    # A held-out `make demo` day (seed 2, 2026-12-03: SYN239953-00001, a pump body, views 1 -> 0). The robot pose is
+    # 0.05 deg off; the coarse verifier's short ICP turned it 25 deg, within the fitness slack of the winner (the
+    # network from a quarter-turn start, 0.03 deg off). Keeping that slid prior left the pair 48 mm GT RMS off, marked
+    # only by the visibility review; the winner agrees with the robot as it reported the pose, so it stays.
+    source, target, truth, prior = pump_pair_whose_prior_verification_turns
+    assert metrics.rotation_error_deg(prior, truth) < 0.1
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    coarse = res.stages["coarse"]
+    h = next(h for h in coarse.extra["hypotheses"] if h["name"] == "prior")
+    assert metrics.rotation_error_deg(se3.from_list(h["fine_T_target_source"]), truth) > 10.0  # its verification slid
+    assert coarse.extra["chosen"] != "prior" and "the robot-pose prior agrees" in coarse.message
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.05
+    assert res.review is None, res.review
+
+
 def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, gearbox_pair_icp_slides_unsettled):
     # No level tests below the review's eigenvalue ratio, yet the finest level is still moving at its last iteration:
     # where the fit is flat along a face, where it stops is not where the data put it. Without the polish (as below
