@@ -305,7 +305,7 @@ def test_the_finalists_are_rescored_in_place():
 
 
 def test_a_finalist_is_refined_on_what_the_target_could_see():
-    # `bench coarse`'s uniform-SO(3) pairs 95 (a 221 mm gearbox housing) and 39 (a manifold) at the scanner's density.
+    # `bench coarse`'s uniform-SO(3) pairs 95 (a 156 mm gearbox housing) and 39 (a manifold) at the scanner's density.
     # The verification's ICP slides the truth 6.5 mm along the housing's height (dense fitness 0.59 against the
     # truth's 0.855): the source points the target's sensor could not see pair with the nearest target points and
     # pull, and the fine re-score stays there. Refined pairing only what the target's range image could have

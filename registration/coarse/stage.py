@@ -114,8 +114,8 @@ class CoarseConfig(Config):
     )
     # A finalist's short ICP slides along what its overlap leaves free: the source points the target's sensor could
     # not see (its far side, past the target's edge) pair with the nearest target points within the gate and pull.
-    # From the exact truth the verification ended 6.5 mm (a 221 mm gearbox housing, 200k points a view) and 29 mm
-    # (946 mm) off along the part's height, dense fitness 0.59 and 0.50 against the truth's 0.86 and 0.87, and the
+    # From the exact truth the verification ended 6.5 mm (a 156 mm gearbox housing, 200k points a view) and 29 mm
+    # (682 mm) off along the part's height, dense fitness 0.59 and 0.50 against the truth's 0.86 and 0.87, and the
     # fine re-score stays there whatever its kernel. Pairing only the source points the target's range image could
     # have returned takes both from there to 0.05 and 0.7 mm (dense 0.86, 0.88). Kept only where it fits densest.
     seen_refine: bool = Field(
