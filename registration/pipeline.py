@@ -164,8 +164,7 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
         # winner is the robot's pose, verified. (A held-out `make demo` pump body, 20k points: the robot pose 0.05 deg
         # off verified to 24.7 deg, within the fitness slack of the winner, the truth 0.03 deg off; keeping the slid
         # prior left the pair 48 mm GT RMS off.)
-        if coarse.extra.get("ambiguous"):
-            coarse.extra["ambiguous"] = None
+        coarse.extra["ambiguous"] = None
         coarse.message += (
             f"; the robot-pose prior agrees ({agree:.1f} deg from the chosen pose; its own verification turned it"
             f" {moved:.0f} deg)"

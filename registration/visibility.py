@@ -125,12 +125,18 @@ class RangeImage:
         """Which points the sensor could have returned: on a pixel with a return and not behind the nearest return
         of its 3x3 neighbourhood by more than `depth_tol_mm` (what is occluded there, or off the scan, has no
         partner in the target). Strict on sloped faces, where that return is nearer than the surface on the ray."""
+        _, _, _, _, r_target = self._lookup(points)
+        return np.isfinite(r_target) & (np.linalg.norm(points, axis=1) <= r_target + depth_tol_mm)
+
+    def _lookup(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
+        """(depth along the image axis, in the image, pixel row, pixel column, the pixel's nearest range or inf) of
+        sensor-frame points; row and column are clipped into the image."""
         uv, depth = self._project(points)
         ij = self._pixels(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0))
         h, w = self.shape
         in_image = (depth > 0) & (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < h) & (ij[:, 1] < w)
-        r_target = np.where(in_image, self.range_mm[np.clip(ij[:, 0], 0, h - 1), np.clip(ij[:, 1], 0, w - 1)], np.inf)
-        return np.isfinite(r_target) & (np.linalg.norm(points, axis=1) <= r_target + depth_tol_mm)
+        i, j = np.clip(ij[:, 0], 0, h - 1), np.clip(ij[:, 1], 0, w - 1)
+        return depth, in_image, i, j, np.where(in_image, self.range_mm[i, j], np.inf)
 
     def violations(
         self,
@@ -148,12 +154,7 @@ class RangeImage:
         # gives NaN here and takes no part).
         with np.errstate(invalid="ignore"):
             facing = np.abs(np.sum(q * n, axis=1)) >= np.cos(np.deg2rad(max_incidence_deg)) * rq
-        uv, depth = self._project(q)
-        ij = self._pixels(np.nan_to_num(uv, nan=-1.0, posinf=-1.0, neginf=-1.0))
-        h, w = self.shape
-        in_image = (depth > 0) & (ij[:, 0] >= 0) & (ij[:, 1] >= 0) & (ij[:, 0] < h) & (ij[:, 1] < w)
-        i, j = np.clip(ij[:, 0], 0, h - 1), np.clip(ij[:, 1], 0, w - 1)
-        r_target = np.where(in_image, self.range_mm[i, j], np.inf)
+        depth, in_image, i, j, r_target = self._lookup(q)
         hit = np.isfinite(r_target)
         in_row = (j >= self.row_lo[i]) & (j <= self.row_hi[i])
         inside = in_image & in_row & (i >= self.col_lo[j]) & (i <= self.col_hi[j])
