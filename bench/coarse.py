@@ -26,7 +26,7 @@ from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
-from registration.coarse.model import DCP_HEAD, HeadConfig, load_coarse_model, shipped_weights_path
+from registration.coarse.model import DCP_HEAD, SETTLED_PASSES, HeadConfig, load_coarse_model, shipped_weights_path
 from registration.coarse.stage import fine_score
 from registration.coarse.train import SPLIT_SEEDS
 from registration.preprocess import prepare
@@ -246,11 +246,15 @@ def _timed(fn):
 
 
 # `_dcp_head` = the same weights through DCP's own head (every soft match, equal weights): the robust head's gain.
+# `_settled` = three passes, the first pass's pose where the third still turned it by more than 2 deg
+# (`SETTLED_PASSES`, chosen on the validation split).
 NETWORKS = (
     "efficient_dcp",
     "dcp_v2",
     "efficient_dcp_2pass",
     "dcp_v2_2pass",
+    "efficient_dcp_settled",
+    "dcp_v2_settled",
     "efficient_dcp_dcp_head",
     "dcp_v2_dcp_head",
 )
@@ -264,10 +268,12 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
         subset = pairs if method in NETWORKS else pairs[:n_slow]
         for p in subset:
             if method in models:
-                iters = 2 if method.endswith("_2pass") else 1
+                passes = {"iterations": 2 if method.endswith("_2pass") else 1}
+                if method.endswith("_settled"):
+                    passes = SETTLED_PASSES
                 head = DCP_HEAD if method.endswith("_dcp_head") else HeadConfig()
                 T, s = _timed(
-                    lambda p=p, m=models[method], it=iters, h=head: m.predict(p.source, p.target, iterations=it, head=h)
+                    lambda p=p, m=models[method], kw=passes, h=head: m.predict(p.source, p.target, head=h, **kw)
                 )
             elif method in ("fpfh_ransac", "fgr"):
                 cfg = FallbackConfig(method="ransac" if method == "fpfh_ransac" else "fgr")
@@ -304,8 +310,8 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     t_start = time.time()
     weights = shipped_weights_path().parent
     models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v3.pt")}
-    models["efficient_dcp_2pass"] = models["efficient_dcp"]
-    models["dcp_v2_2pass"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
+    models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
+    models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
     models["efficient_dcp_dcp_head"] = models["efficient_dcp"]
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
     # 160 SO(3) pairs: one miss is 0.6 %, so the 99.5 % target is at least resolvable to a miss or two.
@@ -359,6 +365,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         / get("efficient_dcp", "table1", "rmse_r"),
         "efficient_mae_r_deg": get("efficient_dcp", "table1", "mae_r"),
         "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= 2.2,
+        "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "table1", "rmse_r"),
+        "efficient_settled_mae_r_deg": get("efficient_dcp_settled", "table1", "mae_r"),
+        "rmse_r_dcp_v2_settled_over_efficient_settled": get("dcp_v2_settled", "table1", "rmse_r")
+        / get("efficient_dcp_settled", "table1", "rmse_r"),
         "efficient_mae_r_target_met": get("efficient_dcp", "table1", "mae_r") <= 1.35,
         "attention_memory_dot_over_efficient_4096_width512": mem("attention", "dot", 4096, 512)
         / max(mem("attention", "efficient", 4096, 512), 1e-3),

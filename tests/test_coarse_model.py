@@ -8,6 +8,7 @@ from registration import metrics, se3
 from registration.coarse import EfficientDCP, NetConfig, dot_product_attention, efficient_attention, load_coarse_model
 from registration.coarse.model import (
     DCP_HEAD,
+    SETTLED_PASSES,
     HeadConfig,
     denormalise_T,
     normalise_pair,
@@ -229,6 +230,26 @@ def test_the_robust_head_beats_dcps_head_with_the_shipped_weights():
             T = model.predict(pair.source, pair.target, head=head)
             err[name].append(metrics.rotation_error_deg(T, pair.T_target_source))
     assert np.mean(err["robust"]) < 0.85 * np.mean(err["dcp"]), err
+
+
+def test_passes_that_do_not_settle_fall_back_to_the_first():
+    # Two validation pairs the threshold was chosen on (the bench's table 1 pairs at 6k points): on a pump body the
+    # passes walk about its bore (4.9, 27, 60 deg off); on a bracket they settle (6.0, 0.5, 0.9 deg off).
+    from registration.synthetic import make_pair
+
+    model = load_coarse_model()
+    for seed, family in ((2_000_515, "pump_body"), (2_000_510, "bracket")):
+        p = make_pair(seed, n_points=6000, noise_mm=0.1, rotation="per_axis", scale_range=(0.95, 1.05))
+        assert p.family == family
+        one, three = (model.predict(p.source, p.target, iterations=k) for k in (1, 3))
+        settled = model.predict(p.source, p.target, **SETTLED_PASSES)
+        err = {k: metrics.rotation_error_deg(T, p.T_target_source) for k, T in (("1", one), ("3", three))}
+        if family == "pump_body":
+            assert err["3"] > 30.0 and err["1"] < 10.0, err
+            np.testing.assert_allclose(settled, one)
+        else:
+            assert err["3"] < 2.0 < err["1"], err
+            np.testing.assert_allclose(settled, three)
 
 
 def test_predict_from_a_start_pose_is_the_network_on_the_posed_source():

@@ -323,6 +323,13 @@ def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndar
     return points[chosen]
 
 
+# Three passes, the first pass's pose where the third still turned it by more than 2 deg: chosen on the 50
+# validation pairs the head was chosen on (thresholds 0.5-8 deg; table 1 protocol, v3 weights): RMSE(R) / MAE(R)
+# 4.56 / 2.43 -> 4.13 / 1.95 deg for Efficient DCP and 4.66 / 2.53 -> 4.50 / 2.02 for DCP-v2. Two passes
+# unguarded went to 7.65 / 2.85 (Efficient DCP): the passes walked three pump bodies and a manifold 17-33 deg.
+SETTLED_PASSES = {"iterations": 3, "settle_deg": 2.0}
+
+
 class CoarseModel:
     """A trained network with its version and metadata: predict(source, target) -> T_target_source in mm."""
 
@@ -347,8 +354,14 @@ class CoarseModel:
         threads: int | None = 1,
         T_init: np.ndarray | None = None,
         head: HeadConfig | None = None,
+        settle_deg: float | None = None,
     ) -> np.ndarray:
         """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source.
+
+        `settle_deg`: where the last of the passes still turned the pose by more than this, the iteration did not
+        settle and the first pass's pose is returned. A pass that lands near the truth moves the next one by a
+        fraction of its error; on a near-symmetric part (a pump body about its bore) the passes walk along the
+        symmetry instead, each as far as the one before (`SETTLED_PASSES`).
 
         `T_init` poses the source before the first pass (the network then predicts the rest of the way).
         `head` None is the robust inference head (`HeadConfig()`); `DCP_HEAD` is DCP's own.
@@ -361,12 +374,18 @@ class CoarseModel:
         rng = np.random.default_rng(seed)
         src, tgt = subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
         T = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
-        for _ in range(max(1, iterations)):
+        T_first, step_deg = T, 0.0
+        for k in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
             with torch.no_grad(), torch_threads(threads):
                 R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n), head or HeadConfig())
             T_step = denormalise_T(se3.make_T(R[0].double().numpy(), t[0].double().numpy()), frame)
             T = se3.compose(T_step, T)
+            step_deg = se3.rotation_angle_deg(T_step[:3, :3])
+            if k == 0:
+                T_first = T
+        if settle_deg is not None and iterations > 1 and step_deg > settle_deg:
+            return T_first
         return T
 
 
