@@ -345,6 +345,24 @@ def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
     assert not r.extra["ambiguous"]
 
 
+def test_a_pick_still_ruled_out_after_the_rescue_is_decided_again_on_poses_verified_in_place():
+    # `bench coarse`'s uniform-SO(3) pair 43 at the scanner's density (a pump body). Every finalist, the rescue's
+    # included, is 108-130 deg off and puts 0.4-0.5 % of the source in the target's free space. The network from
+    # three quarter-turn starts lands within 8 deg of the truth, but the wide verifier slides those poses (and the
+    # exact truth) to 18 deg at fitness 0.49, and in place the truth verifies 0.69 against the finalists' 0.87, below
+    # the finalist margin. Verified again in place and re-scored within `ruled_out_margin`, the truth wins.
+    from bench.coarse import TEST_SEED
+
+    p = make_pair(TEST_SEED + 10_043, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    off = coarse_align(p.source, p.target, CoarseConfig(ruled_out_margin=0))
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 90.0
+    assert off.extra["visibility_violation"] > LIMIT and off.extra["ambiguous"]
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert "ruled_out_rescue" in r.extra["timings"] and r.extra["chosen"].endswith("+in_place")
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert r.extra["visibility_violation"] <= LIMIT
+
+
 def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():
     from registration.coarse.stage import _quarter_turns
 

@@ -153,6 +153,19 @@ class CoarseConfig(Config):
     rescue_below_fitness: float = Field(
         0.7, ge=0, le=1, description="the rescue also runs when the pick verified below this fitness"
     )
+    # A pick the target's sensor still rules out after the rescue says the verified fitness put the wrong poses
+    # first. On a 200k-point uniform-SO(3) pump body the verifier's wide point-to-point level slid even the exact
+    # truth to 18 deg (fitness 0.49), and verified in place the truth scores 0.69 against the ruled-out poses' 0.87:
+    # the voxel fitness counts the source's sparse grazing walls, which only its own sensor saw, as much as its faces
+    # (the truth's dense fitness at a point spacing is 0.94). The network from three quarter-turn starts had landed
+    # within 8 deg of it.
+    ruled_out_margin: float = Field(
+        0.3,
+        ge=0,
+        le=1,
+        description="when the sensor rules out the pick after the rescue: every hypothesis is verified again in "
+        "place, and those within this of the top fitness are re-scored (0 = off)",
+    )
 
 
 def _centroid_T(source: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -702,6 +715,17 @@ def coarse_align(
             add(f"network@q{k}", network(config.rescue_passes, se3.make_T(R, c - R @ c)), model_version=model.version)
         timings["rescue"] = time.perf_counter() - t
         best, ambiguous = _decide(p, hypotheses, config, verify.voxel, target_is_scan, timings)
+    if config.ruled_out_margin > 0 and target_is_scan and best["name"] != "prior" and _ruled_out(best, config):
+        t = time.perf_counter()
+        in_place = _Verifier(p, config, verify.voxel, tight=True)
+        for h in list(hypotheses):
+            T_ref, fitness, rmse = in_place(se3.from_list(h["T_initial"]))
+            hypotheses.append({**{k: v for k, v in h.items() if k in ("T_initial", "model_version")},
+                               "name": f"{h['name']}+in_place", "fitness": fitness, "rmse_mm": rmse,
+                               "T_target_source": se3.as_list(T_ref)})  # fmt: skip
+        timings["ruled_out_rescue"] = time.perf_counter() - t
+        wide = config.model_copy(update={"finalist_margin": max(config.finalist_margin, config.ruled_out_margin)})
+        best, ambiguous = _decide(p, hypotheses, wide, verify.voxel, target_is_scan, timings)
     converged = best["fitness"] >= config.min_fitness
     return StageResult(
         method="coarse",
