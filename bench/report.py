@@ -59,6 +59,8 @@ PAPER_TABLE4 = {  # clean, noisy; the values repeat table 1's RMSE(R), so read t
 PAPER_NAME = {
     "efficient_dcp": "Efficient DCP",
     "dcp_v2": "DCP",
+    "efficient_dcp_settled": "Efficient DCP",
+    "dcp_v2_settled": "DCP",
     "multiscale_icp": "ICP",
     "multiscale_ndt": "NDT",
     "channels_parallel": "MDR",
