@@ -233,8 +233,8 @@ def test_the_robust_head_beats_dcps_head_with_the_shipped_weights():
 
 
 def test_passes_that_do_not_settle_fall_back_to_the_first():
-    # Two validation pairs the threshold was chosen on (the bench's table 1 pairs at 6k points): on a pump body the
-    # passes walk about its bore (4.9, 27, 60 deg off); on a bracket they settle (6.0, 0.5, 0.9 deg off).
+    # Two of the validation pairs the threshold was chosen on (drawn as bench coarse's table 1 pairs): on a pump body
+    # the passes walk about its bore (4.9, 27, 60 deg off); on a bracket they settle (6.0, 0.5, 0.9 deg off).
     from registration.synthetic import make_pair
 
     model = load_coarse_model()

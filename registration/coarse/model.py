@@ -326,7 +326,7 @@ def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndar
 # Three passes, the first pass's pose where the third still turned it by more than 2 deg: chosen on the 50
 # validation pairs the head was chosen on (thresholds 0.5-8 deg; table 1 protocol, v3 weights): RMSE(R) / MAE(R)
 # 4.56 / 2.43 -> 4.13 / 1.95 deg for Efficient DCP and 4.66 / 2.53 -> 4.50 / 2.02 for DCP-v2. Two passes
-# unguarded went to 7.65 / 2.85 (Efficient DCP): the passes walked three pump bodies and a manifold 17-33 deg.
+# unguarded went to 7.65 / 2.85 (Efficient DCP): the second pass walked two pump bodies and a manifold 17-30 deg.
 SETTLED_PASSES = {"iterations": 3, "settle_deg": 2.0}
 
 
