@@ -95,15 +95,16 @@ def attention_costs(sizes, quick: bool, net_cfg: NetConfig) -> list[dict]:
     return rows
 
 
-def _pairs(n: int, rotation: str, points: int, offset: int, light: bool = False):
+def _pairs(n: int, rotation: str, points: int, offset: int, light: bool = False, pivot: str = "centroid"):
     """The test split's pairs; `light` keeps only what the coarse stage and its scoring read (a 200k-point pair
-    carries ~30 MB of clean copies, normals and masks; 160 of them would hold ~5 GB)."""
+    carries ~30 MB of clean copies, normals and masks; 160 of them would hold ~5 GB). `pivot="sensor"`: the source
+    stays a raw scan (see `PairConfig.pivot`)."""
     from registration.synthetic import make_pair
 
     pairs = []
     for i in range(n):
         seed = TEST_SEED + offset + i
-        p = make_pair(seed, n_points=points, noise_mm=0.1, rotation=rotation, scale_range=(0.95, 1.05))
+        p = make_pair(seed, n_points=points, noise_mm=0.1, rotation=rotation, scale_range=(0.95, 1.05), pivot=pivot)
         if light:
             p = dataclasses.replace(
                 p, clean_source=None, clean_target=None, source_outlier=None, target_outlier=None, target_normals=None
@@ -170,6 +171,7 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
 
 SCANNER_SO3 = "uniform_so3_scanner"
+RAW_SO3 = "uniform_so3_raw_source"
 
 
 def _pipeline_on_misses(pairs: list, row: dict, pipeline: tuple) -> dict:
@@ -287,9 +289,12 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
                 r, s = _timed(lambda p=p, m=m, pr=pr: coarse_stage(p.source, p.target, PipelineConfig(), m, pr))
                 T = r.T_target_source
                 flags.append(r.extra.get("ambiguous"))
-            else:  # coarse_stage
+            else:  # coarse_stage, coarse_stage_both_sensors (the source's sensor asked too: a raw source)
+                vis = VisibilityConfig(source_is_scan=method == "coarse_stage_both_sensors")
                 r, s = _timed(
-                    lambda p=p: coarse_align(p.source, p.target, CoarseConfig(), model=models["efficient_dcp"])
+                    lambda p=p, vis=vis: coarse_align(
+                        p.source, p.target, CoarseConfig(visibility=vis), model=models["efficient_dcp"]
+                    )
                 )
                 T = r.T_target_source
                 flags.append(r.extra.get("ambiguous"))
@@ -331,6 +336,16 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         _pairs(n_so3, "uniform", points, 10_000),
         models,
         ["efficient_dcp", "coarse_stage", "coarse_stage_prior"],
+        n_so3,
+        progress,
+    )
+    # The same parts, views and rotations with the source kept a raw scan (turned about its own sensor, not its
+    # centroid): as a scan comes off the scanner, so its sensor can be asked too (`source_is_scan`).
+    rows += table_rows(
+        RAW_SO3,
+        _pairs(n_so3, "uniform", points, 10_000, pivot="sensor"),
+        models,
+        ["coarse_stage", "coarse_stage_both_sensors"],
         n_so3,
         progress,
     )
@@ -391,6 +406,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
             "coarse_stage", "uniform_so3", "failures_truth_fits_no_better"
         ),
         "coarse_stage_flagged_ambiguous_uniform_so3": get("coarse_stage", "uniform_so3", "flagged_ambiguous"),
+        "coarse_stage_within_10deg_uniform_so3_raw_source": get("coarse_stage", RAW_SO3, "within_10deg"),
+        "coarse_stage_both_sensors_within_10deg_uniform_so3_raw_source": get(
+            "coarse_stage_both_sensors", RAW_SO3, "within_10deg"
+        ),
         "coarse_stage_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "within_10deg"),
         "coarse_stage_prior_within_10deg_uniform_so3_scanner": get("coarse_stage_prior", SCANNER_SO3, "within_10deg"),
         "pipeline_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_within_10deg"),

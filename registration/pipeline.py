@@ -30,7 +30,7 @@ from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
 from registration.preprocess import Prepared, as_points, knn_index, nearest, prepare
 from registration.results import RegistrationResult, StageResult
-from registration.visibility import VisibilityConfig, pose_violation, scan_view
+from registration.visibility import VisibilityConfig, pose_violations, scan_view
 
 
 class PipelineConfig(Config):
@@ -267,16 +267,20 @@ def review_visibility(
     the pair is registered and marked for a person's look, not failed."""
     if not target_is_scan or not fused.converged:
         return
-    violation = pose_violation(prepared, fused.T_target_source, config)
-    if violation is None:
+    forward, reverse = pose_violations(prepared, fused.T_target_source, config)
+    if forward is None:
         return
+    violation = forward if reverse is None else max(forward, reverse)
     fused.extra["visibility_violation"] = violation
     if violation > config.max_violation:
+        which, sensor, flag = (
+            ("source", "target", "enabled") if violation == forward else ("target", "source", "source_is_scan")
+        )
         fused.extra["review"] = (
-            f"the final pose puts {100 * violation:.1f} % of the source where the target's sensor saw through (free "
+            f"the final pose puts {100 * violation:.1f} % of the {which} where the {sensor}'s sensor saw through (free "
             f"space, or beyond the part's silhouette; at most {100 * config.max_violation:.1f} % for a right pose): a "
-            "pose slid along a face or flipped, or the target is not a raw scan in its sensor frame "
-            "(coarse.visibility.enabled: false)"
+            f"pose slid along a face or flipped, or the {sensor} is not a raw scan in its sensor frame "
+            f"(coarse.visibility.{flag}: false)"
         )
 
 

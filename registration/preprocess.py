@@ -105,9 +105,10 @@ def normals_at(index: KnnIndex, points: np.ndarray, idx: np.ndarray, radius_mm: 
     return pca_planes(points, neighbours, d2 <= radius_mm**2)[1]
 
 
-def pca_planes(points: np.ndarray, neighbours: np.ndarray, valid: np.ndarray | None = None):
+def pca_planes(points: np.ndarray, neighbours: np.ndarray, valid: np.ndarray | None = None, variation: bool = False):
     """(centroids, normals), each (m, 3): the least-squares plane of each neighbourhood (m, k indices into points),
-    `valid` (m, k) leaving neighbours out; fewer than 3 left: a NaN normal."""
+    `valid` (m, k) leaving neighbours out; fewer than 3 left: a NaN normal. `variation`: also the surface variation
+    (m,), the smallest eigenvalue over the trace of the neighbourhood's covariance (0 on a plane, 1/3 at most)."""
     w = np.ones(neighbours.shape) if valid is None else valid.astype(np.float64)
     count = w.sum(axis=1)
     coords = [points[:, a][neighbours] for a in range(3)]
@@ -117,7 +118,14 @@ def pca_planes(points: np.ndarray, neighbours: np.ndarray, valid: np.ndarray | N
     c = [(wdev[a] * dev[b]).sum(axis=1) for a, b in ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))]
     normals = _smallest_eigenvector(*c)
     normals[count < 3] = np.nan
-    return centroid, normals
+    if not variation:
+        return centroid, normals
+    n0, n1, n2 = normals[:, 0], normals[:, 1], normals[:, 2]
+    smallest = (
+        c[0] * n0 * n0 + c[1] * n1 * n1 + c[2] * n2 * n2 + 2.0 * (c[3] * n0 * n1 + c[4] * n0 * n2 + c[5] * n1 * n2)
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return centroid, normals, smallest / (c[0] + c[1] + c[2])
 
 
 @np.errstate(invalid="ignore", divide="ignore", over="ignore", under="ignore")
@@ -219,6 +227,7 @@ class Prepared:
     # The target's points dropped as stray returns: most are real returns where the beams graze a surface (sparse
     # there), which a visibility test needs (registration.visibility).
     target_strays: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)
+    source_strays: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)  # the same, of the source
     _levels: dict = field(default_factory=dict, repr=False)
     # Open3D clouds per level (normals estimated): not picklable, so dropped when the pair is sent to a worker.
     _clouds: dict = field(default_factory=dict, repr=False)
@@ -242,6 +251,10 @@ class Prepared:
         """A fixed random subset of the source (n points), drawn once per pair: every pose scored on it (the coarse
         stage's dense fitness, the visibility test) sees the same points."""
         return self.cached_clouds(("source_sample", n), lambda: random_subset(self.source, n, seed=1))
+
+    def target_sample(self, n: int) -> np.ndarray:
+        """The same of the target (the visibility test against the source's sensor)."""
+        return self.cached_clouds(("target_sample", n), lambda: random_subset(self.target, n, seed=2))
 
     def dense_fitness(self, T_target_source: np.ndarray, gate_mm: float, n_points: int) -> float:
         """Fraction of a raw source sample within gate_mm of a raw target point: at a gate near the point spacing a
@@ -282,15 +295,15 @@ def prepare(source, target, init_T_target_source, stray_spacings: float = 4.0, s
     init = as_transform(init_T_target_source if init_T_target_source is not None else np.eye(4), "init_T_target_source")
     extent = robust_extent_mm(tgt)
     spacing = point_spacing_mm(tgt, extent)
-    removed, strays = (0, 0), np.empty((0, 3))
+    removed, strays, source_strays = (0, 0), np.empty((0, 3)), np.empty((0, 3))
     if stray_min_points > 1:
         ms = density_mask(src, stray_spacings * spacing, stray_min_points)
         mt = density_mask(tgt, stray_spacings * spacing, stray_min_points)
         # A sparse cloud could lose most of itself: then it has no strays to speak of, keep it whole.
         if ms.mean() > 0.5 and mt.mean() > 0.5:
             removed = (int((~ms).sum()), int((~mt).sum()))
-            src, tgt, strays = src[ms], tgt[mt], tgt[~mt]
-    return Prepared(src, tgt, init, extent, spacing, removed, target_strays=strays)
+            src, tgt, strays, source_strays = src[ms], tgt[mt], tgt[~mt], src[~ms]
+    return Prepared(src, tgt, init, extent, spacing, removed, target_strays=strays, source_strays=source_strays)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, weights: np.ndarray | None = None):

@@ -10,6 +10,9 @@ source in such places; the truth puts next to none there (at most 0.05 % on 128 
 Surfaces the target's sensor would see at grazing incidence take no part: a scanner loses those returns (a thin wall
 seen edge-on), so its free space behind them is not evidence. Holes inside the part's outline are no evidence either
 (a fixture cropped out, a shiny patch): only free space and what lies beyond the silhouette rule a pose out.
+
+Where the source is a raw scan too (`VisibilityConfig.source_is_scan`), the target is tested the same way against
+the source's range image, and the larger of the two fractions rules.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, estimate_normals
+from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, pca_planes, point_spacing_mm
 
 # Beyond this angle from the mean ray the gnomonic projection stretches without bound; a raw scan's field of view is
 # far narrower, so a cloud reaching it is not in a sensor frame (a CAD model sampled, a merged or world-frame cloud).
@@ -42,6 +45,24 @@ class VisibilityConfig(Config):
     depth_spacings: float = Field(3.0, gt=0, description="free space starts this far in front of the target (spacings)")
     pixel_spacings: float = Field(1.5, gt=0, description="range-image pixel (target point spacings at the part)")
     sample_points: int = Field(20_000, ge=100, description="source points tested")
+    # Off by default: a source moved off its sensor frame (bench coarse's and table 4's protocols turn it about its
+    # centroid) has no free space to test. On 160 uniform-SO(3) pairs at 6k points whose source stayed a raw scan
+    # (turned about its own sensor), the coarse stage landed 156 within 10 deg with both tests, 154 with the target's
+    # alone (two pump bodies: their picks put 2.4 and 3.1 % of the target in the source's free space); the truth put
+    # none anywhere.
+    source_is_scan: bool = Field(
+        False,
+        description="the source is a raw scan in its sensor frame too: the target is also tested against the "
+        "source's range image",
+    )
+    # In that test, target points whose neighbourhood is not a plane take no part. Estimated from a 6k-point
+    # sample over 3 of its spacings (16 mm on a 728 mm cover), a thin wall's neighbourhood spans both its faces and
+    # the normal comes out 23 deg from the source's ray where the true one is 87.5: the wall the source's sensor saw
+    # edge-on (its returns lost) then counted, and the truth put 3.1 % of the target in the source's free space
+    # (0 with the gate, 76-83 % of the sample kept).
+    max_surface_variation: float = Field(
+        0.05, gt=0, le=1 / 3, description="tested target points above this surface variation take no part"
+    )
 
 
 @dataclass(frozen=True)
@@ -187,12 +208,50 @@ def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.nda
     return image, sample, normals
 
 
-def pose_violation(p: Prepared, T_target_source: np.ndarray, config: VisibilityConfig) -> float | None:
-    """Fraction of the source sample the target's sensor says cannot be where this pose puts it, or None when the
-    test does not apply (disabled, or the target is not a raw scan in its sensor frame)."""
+def source_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.ndarray, np.ndarray, float] | None:
+    """(the source's range image, the tested target sample, its normals where its neighbourhood is a plane, the
+    source's point spacing), cached on the prepared pair; None when the source cannot be a raw scan."""
+
+    def make():
+        scan = np.vstack([p.source, p.source_strays])
+        spacing = point_spacing_mm(scan)
+        image = RangeImage.for_scan(scan, spacing, config.pixel_spacings)
+        if image is None:
+            return None
+        sample = p.target_sample(config.sample_points)
+        radius = 3.0 * p.spacing_mm * float(np.sqrt(max(len(p.target), 1) / max(len(sample), 1)))
+        neighbours, d2 = nearest(knn_index(sample), sample, 20)
+        valid = d2 <= radius**2
+        _, normals, variation = pca_planes(sample, neighbours, valid, variation=True)
+        planar = (variation <= config.max_surface_variation) & (valid.sum(axis=1) >= 6)
+        return image, sample, np.where(planar[:, None], normals, np.nan), spacing
+
+    key = ("source_view", config.pixel_spacings, config.sample_points, config.max_surface_variation)
+    return p.cached_clouds(key, make)
+
+
+def pose_violations(
+    p: Prepared, T_target_source: np.ndarray, config: VisibilityConfig
+) -> tuple[float | None, float | None]:
+    """(fraction of the source sample the target's sensor says cannot be where this pose puts it, the same of the
+    target sample and the source's sensor); None where a test does not apply (disabled, not a raw scan in its
+    sensor frame, or `source_is_scan` off)."""
     view = scan_view(p, config) if config.enabled else None
     if view is None:
-        return None
+        return None, None
     image, sample, normals = view
-    gate = config.depth_spacings * p.spacing_mm
-    return image.violations(T_target_source, sample, normals, gate, config.incidence_deg).total
+    forward = image.violations(T_target_source, sample, normals, config.depth_spacings * p.spacing_mm,
+                               config.incidence_deg).total  # fmt: skip
+    back = source_view(p, config) if config.source_is_scan else None
+    if back is None:
+        return forward, None
+    image, sample, normals, spacing = back
+    reverse = image.violations(se3.invert(T_target_source), sample, normals, config.depth_spacings * spacing,
+                               config.incidence_deg).total  # fmt: skip
+    return forward, reverse
+
+
+def pose_violation(p: Prepared, T_target_source: np.ndarray, config: VisibilityConfig) -> float | None:
+    """The larger of `pose_violations`: what rules a pose out; None when no test applies."""
+    forward, reverse = pose_violations(p, T_target_source, config)
+    return forward if reverse is None else max(forward, reverse)

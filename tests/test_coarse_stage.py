@@ -363,6 +363,27 @@ def test_a_pick_still_ruled_out_after_the_rescue_is_decided_again_on_poses_verif
     assert r.extra["visibility_violation"] <= LIMIT
 
 
+def test_a_raw_source_is_also_tested_against_its_own_sensor():
+    # `bench coarse`'s uniform-SO(3) pair 57 at 6k points with the source kept a raw scan (turned about its own
+    # sensor, `pivot="sensor"`), a pump body: the pick, 104 deg off, fits as well as the truth and puts nothing in
+    # the target's free space, but 2.4 % of the target in the source's. With `source_is_scan` the truth wins.
+    from bench.coarse import TEST_SEED
+    from registration.preprocess import prepare
+    from registration.visibility import pose_violations
+
+    p = make_pair(TEST_SEED + 10_057, n_points=6000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05),
+                  pivot="sensor")  # fmt: skip
+    off = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 90.0 and off.extra["ambiguous"]
+    both = VisibilityConfig(source_is_scan=True)
+    prepared = prepare(p.source, p.target, None)
+    forward, reverse = pose_violations(prepared, off.T_target_source, both)
+    assert forward <= LIMIT < reverse, (forward, reverse)
+    assert max(pose_violations(prepared, p.T_target_source, both)) <= LIMIT
+    r = coarse_align(p.source, p.target, CoarseConfig(visibility=both))
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+
+
 def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():
     from registration.coarse.stage import _quarter_turns
 

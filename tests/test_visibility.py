@@ -76,3 +76,40 @@ def test_holes_in_the_target_do_not_rule_the_truth_out():
     v = image.violations(p.T_target_source, p.source, estimate_normals(p.source, 3.0 * spacing, 20), 3.0 * spacing)
     assert v.background > 0.01, "the holes are there"
     assert v.total < LIMIT
+
+
+def test_a_source_turned_about_its_sensor_stays_a_raw_scan():
+    # make_pair(pivot="sensor"): view B in its own sensor frame, turned about that sensor. The sensor stays at the
+    # source's origin, so the truth's translation is where B's sensor sits in A's frame, and both sensors see the
+    # truth as they should.
+    from registration.preprocess import prepare
+    from registration.visibility import pose_violations
+
+    p = make_pair(42, family="gearbox_housing", n_points=20_000, rotation="uniform", pivot="sensor")
+    T_ab = se3.invert(p.T_world_target_sensor) @ p.T_world_source_sensor
+    np.testing.assert_allclose(p.T_target_source[:3, 3], T_ab[:3, 3], atol=1e-6)
+    prepared = prepare(p.source, p.target, None)
+    forward, reverse = pose_violations(prepared, p.T_target_source, VisibilityConfig(source_is_scan=True))
+    assert forward < LIMIT and reverse < LIMIT, (forward, reverse)
+    # Off by default: the bench's protocols move the source off its sensor frame.
+    assert pose_violations(prepared, p.T_target_source, VisibilityConfig())[1] is None
+    # Moved 10 spacings towards its own sensor, the target floats in the source's free space.
+    spacing = point_spacing_mm(p.source)
+    towards = -p.source.mean(axis=0) / np.linalg.norm(p.source.mean(axis=0))
+    T_moved = p.T_target_source @ se3.make_T(None, -10.0 * spacing * towards)
+    assert pose_violations(prepared, T_moved, VisibilityConfig(source_is_scan=True))[1] > 10 * LIMIT
+
+
+def test_surface_variation_is_zero_on_a_plane_and_above_the_gate_in_a_blob():
+    from registration.preprocess import knn_index, nearest, pca_planes
+
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-1, 1, (500, 2)), np.zeros(500)]
+    blob = rng.normal(size=(500, 3))
+    gate = VisibilityConfig().max_surface_variation
+    fits = {}
+    for name, points, lo, hi in (("plane", plane, 0.0, 1e-9), ("blob", blob, 2 * gate, 1 / 3 + 1e-9)):
+        neighbours, _ = nearest(knn_index(points), points, 30)
+        _, fits[name], variation = pca_planes(points, neighbours, variation=True)
+        assert np.all((variation >= lo) & (variation <= hi)), (name, variation.min(), variation.max())
+    np.testing.assert_allclose(np.abs(fits["plane"][:, 2]), 1.0, atol=1e-9)

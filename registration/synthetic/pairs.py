@@ -2,7 +2,8 @@
 
 The target is view A in its sensor frame. The source is view B expressed in the target frame (`frame="target"`,
 the default) or in its own sensor frame (`frame="sensor"`), then moved by the protocol's perturbation
-(a rotation about the source centroid and a shift) so that `T_target_source` maps it back onto the target.
+(a rotation about the source centroid and a shift) so that `T_target_source` maps it back onto the target;
+`pivot="sensor"` turns view B about its own sensor instead, so the source stays a raw scan in a sensor frame.
 With `frame="target"` the ground truth *is* the perturbation: its angle is the protocol's rotation and it moves
 the source centroid by the protocol's translation, which is what Tables 1 and 3 mean by an initial offset.
 """
@@ -46,6 +47,11 @@ class PairConfig(Config):
     view_angle_deg: tuple[float, float] = Field((15.0, 35.0), description="angle between the two sensor poses")
     max_tries: int = Field(40, ge=1, description="view B resamples before keeping the best seen")
     frame: Literal["target", "sensor"] = Field("target", description="source before the perturbation")
+    pivot: Literal["centroid", "sensor"] = Field(
+        "centroid",
+        description="centroid: the perturbation turns the source about its centroid, then shifts it; sensor: the "
+        "source stays a raw scan, view B in its own sensor frame turned about that sensor, no shift (frame ignored)",
+    )
     scanner: ScannerConfig = Field(default_factory=ScannerConfig)
 
     @model_validator(mode="after")
@@ -130,13 +136,16 @@ def make_pair(seed: int, config: PairConfig | None = None, **overrides) -> ScanP
     view_b, overlap, angle, tries = ps.next_view(view_a, rng, cfg.view_angle_deg, cfg.min_overlap, cfg.max_tries)
     T_b = view_b.T_world_sensor
     T_ab = se3.invert(T_a) @ T_b  # sensor B -> sensor A
-    T_base = np.eye(4) if cfg.frame == "target" else T_ab
+    T_base = np.eye(4) if cfg.frame == "target" and cfg.pivot == "centroid" else T_ab
     base_pts = transform(T_ab @ se3.invert(T_base), view_b.points)
     base_clean = transform(T_ab @ se3.invert(T_base), view_b.clean_points)
     surface = ~view_b.outlier
     R, t = random_perturbation(cfg, rng)
-    c = base_clean[surface].mean(axis=0) if surface.any() else np.zeros(3)
-    T_pert = se3.make_T(R, c + t - R @ c)  # rotate about the centroid, then shift by t
+    if cfg.pivot == "sensor":  # turned about the sensor at the origin: still a raw scan, in a turned sensor frame
+        T_pert = se3.make_T(R, np.zeros(3))
+    else:
+        c = base_clean[surface].mean(axis=0) if surface.any() else np.zeros(3)
+        T_pert = se3.make_T(R, c + t - R @ c)  # rotate about the centroid, then shift by t
     T_pert_inv = se3.invert(T_pert)
     return ScanPair(
         source=transform(T_pert_inv, base_pts),
