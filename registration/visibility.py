@@ -49,17 +49,18 @@ class VisibilityConfig(Config):
     # centroid) has no free space to test. On 160 uniform-SO(3) pairs at 6k points whose source stayed a raw scan
     # (turned about its own sensor), the coarse stage landed 156 within 10 deg with both tests, 154 with the target's
     # alone (two pump bodies: their picks put 2.4 and 3.1 % of the target in the source's free space); the truth put
-    # none anywhere.
+    # at most 0.12 % anywhere.
     source_is_scan: bool = Field(
         False,
         description="the source is a raw scan in its sensor frame too: the target is also tested against the "
         "source's range image",
     )
-    # In that test, target points whose neighbourhood is not a plane take no part. Estimated from a 6k-point
-    # sample over 3 of its spacings (16 mm on a 728 mm cover), a thin wall's neighbourhood spans both its faces and
-    # the normal comes out 23 deg from the source's ray where the true one is 87.5: the wall the source's sensor saw
-    # edge-on (its returns lost) then counted, and the truth put 3.1 % of the target in the source's free space
-    # (0 with the gate, 76-83 % of the sample kept).
+    # In that test, target points whose neighbourhood is not a plane take no part. In a prototype that also tested
+    # the target's stray returns, normals from a 6k-point sample over 3 of its spacings (16 mm on a 728 mm cover)
+    # spanned both faces of its thin walls and came out 23 deg from the source's ray where the true one is 87.5: the
+    # walls the source's sensor saw edge-on (their returns lost) counted, and the truth put 3.1 % of the target in
+    # the source's free space (0 with the gate, 76-83 % of the sample kept). Here the sample leaves the strays out
+    # and those 160 pairs come out the same with and without the gate: it guards what the stray filter leaves.
     max_surface_variation: float = Field(
         0.05, gt=0, le=1 / 3, description="tested target points above this surface variation take no part"
     )
