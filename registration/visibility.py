@@ -24,7 +24,15 @@ from pydantic import Field
 
 from registration import se3
 from registration.config import Config
-from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, pca_planes, point_spacing_mm
+from registration.preprocess import (
+    Prepared,
+    estimate_normals,
+    knn_index,
+    nearest,
+    pca_planes,
+    point_spacing_mm,
+    subset_spacing_mm,
+)
 
 # Beyond this angle from the mean ray the gnomonic projection stretches without bound; a raw scan's field of view is
 # far narrower, so a cloud reaching it is not in a sensor frame (a CAD model sampled, a merged or world-frame cloud).
@@ -204,7 +212,7 @@ def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.nda
     n = config.sample_points
     sample = p.source_sample(n)  # the coarse stage's dense fitness scores the same points
     # Normals from the sample itself, over about 3 of its point spacings (it is sparser than the scan).
-    radius = 3.0 * p.spacing_mm * float(np.sqrt(max(len(p.source), 1) / max(len(sample), 1)))
+    radius = 3.0 * subset_spacing_mm(p.spacing_mm, len(p.source), len(sample))
     normals = p.cached_clouds(("source_sample_normals", n), lambda: estimate_normals(sample, radius, 20))
     return image, sample, normals
 
@@ -220,7 +228,8 @@ def source_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.n
         if image is None:
             return None
         sample = p.target_sample(config.sample_points)
-        radius = 3.0 * p.spacing_mm * float(np.sqrt(max(len(p.target), 1) / max(len(sample), 1)))
+        radius = 3.0 * subset_spacing_mm(p.spacing_mm, len(p.target), len(sample))
+        # The same neighbourhoods as the forward test's `estimate_normals`, by pca_planes: the gate needs the spread.
         neighbours, d2 = nearest(knn_index(sample), sample, 20)
         valid = d2 <= radius**2
         _, normals, variation = pca_planes(sample, neighbours, valid, variation=True)
