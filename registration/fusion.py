@@ -269,14 +269,16 @@ class FusionConfig(Config):
     split_review_fraction: float = Field(
         0.01, ge=0, description="... 'alike': residuals within this fraction of each other (0: never review)"
     )
-    # On a sparse scan the polish's full-resolution minimum is biased by the target's sampling, and a polish that moves
-    # the fused pose far means it and the channels disagree by many times the precision a pair needs. On 288 `make
-    # demo` pairs (20k points) the 7 polishes that moved the pose 0.8-2.7 mm all ended past 0.1 mm GT RMS (0.15-3.3 mm;
-    # 2 of them marked by nothing else, at 0.15 and 1.24 mm), the largest move on a pair that ended within 0.1 mm was
-    # 0.49 mm. On dense scans the edges hold the minimum: on table 4's 64 pairs at 200k points the polish moved a noisy
-    # cover 0.69 mm onto the truth (0.67 -> 0.021 mm), so the review stays below polish_review_below_points.
+    # On a sparse scan the polish's full-resolution minimum is biased by the target's sampling: the polished pose and
+    # the channels' fusion are two estimates that fit alike (the polish is kept within polish_tolerance), and a move
+    # of 0.3 mm RMS between them is 3x the precision a pair needs, so the pose cannot be claimed to it. On 720 `make
+    # demo` pairs (20k points, seeds 0-4) 0.75 left 4 pairs past 0.1 mm GT RMS unmarked, 3 of them polished 0.42-0.62
+    # mm (a bracket ICP had 3 um off, polished to 0.20 mm); at 0.3 those 3 are marked and 5 more (0.009-0.073 mm off:
+    # right, but not knowably so), 62 marked in all against 54. On dense scans the edges hold the minimum: on table
+    # 4's 64 pairs at 200k points the polish moved a noisy cover 0.69 mm onto the truth (0.67 -> 0.021 mm), so the
+    # review stays below polish_review_below_points.
     polish_review_mm: float = Field(
-        0.75, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
+        0.3, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
     )
     polish_review_below_points: int = Field(
         50_000, ge=0, description="... a target of fewer points than this: where the polish's minimum is biased"

@@ -32,6 +32,13 @@ def gearbox_pair_the_polish_moves_far():
 
 
 @pytest.fixture(scope="session")
+def bracket_pair_the_polish_moves_off_icp():
+    """The held-out production day 2026-12-08 (seed 2): SYN239958-00002 (a bracket), views 2 -> 1, where ICP ends
+    3 um off and the polish moves the fused pose 0.42 mm to 0.20 mm off."""
+    return demo_gearbox_pair(239_958, k=1, part=2)
+
+
+@pytest.fixture(scope="session")
 def gearbox_pair_on_one_face():
     """The production day 2026-12-14 (seed 0): SYN39964-00000, views 2 -> 1."""
     return demo_gearbox_pair(39_964)

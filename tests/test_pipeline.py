@@ -156,6 +156,22 @@ def test_a_polish_that_moves_a_sparse_pose_far_marks_the_pair(config, models, ge
     assert _polish_review(polish, len(target), 3.3, config.fusion.model_copy(update={"polish_review_mm": 0})) is None
 
 
+def test_a_sparse_pose_polished_past_three_times_the_precision_is_marked(
+    config, models, bracket_pair_the_polish_moves_off_icp
+):
+    # A held-out demo bracket (20k points): ICP ends 3 um off, NDT 0.22 mm, with residuals 0.6 % apart, and the polish
+    # moves the fused pose 0.42 mm (RMS) to about 0.2 mm off, scoring within its tolerance of the fused pose. No score
+    # ranks the two, so the pose cannot be claimed to 0.1 mm and the pair must not pass unmarked.
+    source, target, truth, prior = bracket_pair_the_polish_moves_off_icp
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    polish = res.stages["fused"].extra["polish"]
+    assert polish["ran"] and polish["kept"] and config.fusion.polish_review_mm < polish["moved_mm"] < 0.75
+    gt = {k: metrics.gt_point_rmse_mm(source, res.stages[k].T_target_source, truth) for k in ("icp", "ndt")}
+    assert gt["icp"] < 0.01 < 0.1 < gt["ndt"], gt  # the channels are as described: one right, one not
+    assert res.review is not None and "the full-resolution polish moved the pose" in res.review, res.review
+
+
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
     # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: from the
     # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,
