@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -266,16 +267,29 @@ class Prepared:
         return float(np.mean(d2[:, 0] <= gate_mm**2))
 
     def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-        """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""
+        """(centroids, counts) of the source or target at this voxel, built from the finer level `_base_voxel` names
+        (or the raw cloud), so that its points depend on the voxel alone."""
         key = (which, round(voxel, 9))
         if key not in self._levels:
-            finer = [v for (w, v) in list(self._levels) if w == which and v <= voxel / 1.9]
-            if finer:
-                base, weights = self._levels[(which, max(finer))]
-            else:
+            base_voxel = self._base_voxel(voxel)
+            if base_voxel is None:
                 base, weights = (self.source if which == "source" else self.target), None
+            else:
+                base, weights = self.level(which, base_voxel)
             self._levels[key] = voxel_downsample(base, voxel, weights)
         return self._levels[key]
+
+    def _base_voxel(self, voxel: float) -> float | None:
+        """The level a coarser level is summed from: the largest 2^k x 2 spacings at most voxel / 1.9, None (the raw
+        cloud) below that. A fixed chain, not the nearest finer level in the cache: the two channels fill the cache
+        from two threads, and a level summed from whichever finer one happened to be there first moved its points
+        near the voxel walls, so NDT's pose varied from run to run with the threads' timing (on a weakly held demo
+        gearbox housing 0.62 or 0.65 mm GT RMS, and the fused pose 0.56 or 0.09 mm), and the flow's tasks, each
+        with its own copy of the cache, could disagree with `register`."""
+        unit = 2.0 * self.spacing_mm
+        if not unit > 0 or voxel / 1.9 < unit:
+            return None
+        return unit * 2.0 ** math.floor(math.log2(voxel / 1.9 / unit))
 
     def build(self, voxels: list[float], which: tuple[str, ...] = ("target", "source")) -> None:
         """Fill the cache fine to coarse so every level but the finest comes from a small cloud."""

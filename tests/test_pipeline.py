@@ -431,3 +431,37 @@ def test_fine_start_passes_the_verified_voxel_only_for_a_pose_the_coarse_stage_p
     assert fine_start(p, unverified, cfg)[0].init_voxel_mm is None
     # Against a CAD model's sample the wide level stays whatever the start.
     assert fine_start(p, verified, cfg, target_is_scan=False)[1].verified_start_voxels == 0.0
+
+
+def test_the_flows_tasks_register_a_pair_to_the_pose_register_gives(config, models, tmp_path):
+    # A nightly run, a backfill from the UI and `medpnet register` must agree on a pair. The flow runs each stage as
+    # its own Ray task on a copy of the pair (each channel with only the load task's caches), `register` runs both
+    # channels in threads on one shared cache. On this held-out demo gearbox housing (20k points, weakly held) NDT's
+    # voxel levels once depended on what the cache held: the flow's NDT pose ended 0.17 mm from `register`'s, and
+    # `register`'s fused pose 0.09 or 0.56 mm off from run to run, with which thread built a level first.
+    import pickle
+    from datetime import date
+
+    from storage.datasets import write_inbox_day
+    from tasks.pairs import discover_pairs
+    from tasks.stages import RunSpec, coarse_task, fuse_task, icp_task, load_pair_task, ndt_task
+
+    day = date(2026, 11, 30)
+    write_inbox_day(tmp_path, day, 1, 3, 1, 20_000)
+    ref = next(r for r in discover_pairs(tmp_path, day, day) if r.pair_id == "2026-11-30/SYN139950-00000/1-2")
+    spec = RunSpec(
+        pipeline_config=config.model_dump(mode="json"), config_fingerprint=config.fingerprint(),
+        model_versions=models.versions, catalog_path=str(tmp_path / "catalog.db"), archive_root=str(tmp_path),
+    )  # fmt: skip
+
+    def wire(x):  # what Ray's object store does between two tasks
+        return pickle.loads(pickle.dumps(x))
+
+    pair = wire(load_pair_task.fn(ref, spec))
+    coarse = wire(coarse_task.fn(wire(pair), spec))
+    channels = {"icp": wire(icp_task.fn(wire(pair), coarse, spec)), "ndt": wire(ndt_task.fn(wire(pair), coarse, spec))}
+    fused = fuse_task.fn(wire(pair), channels["icp"], channels["ndt"], spec, coarse=coarse)
+    res = register(pair.source, pair.target, config, models, prior_T_target_source=pair.prior_T_target_source)
+    for name, stage in {"coarse": coarse, **channels, "fused": fused}.items():
+        np.testing.assert_allclose(stage.T_target_source, res.stages[name].T_target_source, atol=1e-9, err_msg=name)
+    assert (fused.extra.get("polish_review") is None) == (res.stages["fused"].extra.get("polish_review") is None)

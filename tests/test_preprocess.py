@@ -47,3 +47,24 @@ def test_a_non_finite_query_is_a_clear_error():
     index = knn_index(np.random.default_rng(0).uniform(0, 1, (50, 3)))
     with pytest.raises(ValueError, match="1 of 2 points are not finite"):
         nearest(index, np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0]]))
+
+
+def test_a_level_is_the_same_whichever_levels_were_built_before_it():
+    # The ICP and NDT channels fill one pair's level cache from two threads; a level must not depend on which
+    # finer levels happened to be there first, or a pair registers differently from run to run.
+    from registration.preprocess import prepare
+
+    rng = np.random.default_rng(0)
+    # A 300 x 200 mm plate with a 60 mm boss: a scan-like surface, about 1 mm spacing.
+    xy = rng.uniform([0, 0], [300, 200], size=(60_000, 2))
+    z = np.where(np.hypot(xy[:, 0] - 150, xy[:, 1] - 100) < 30, 25.0, 0.0) + rng.normal(0, 0.05, len(xy))
+    cloud = np.column_stack([xy, z])
+    fresh, used = prepare(cloud, cloud, None), prepare(cloud, cloud, None)
+    spacing = fresh.spacing_mm
+    for voxel in (2.3 * spacing, 5.1 * spacing, 11.7 * spacing):  # what another channel may have asked for first
+        used.level("source", voxel)
+    for voxel in (9.0 * spacing, 24.0 * spacing):
+        a, b = fresh.level("source", voxel), used.level("source", voxel)
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+        assert a[1].sum() == len(fresh.source)  # every point counted once, whichever chain built it
