@@ -71,8 +71,9 @@ def submit_channels(
     """
     p = _prepared(source, target, init_T_target_source, prepared)
     pool = channel_pool()
-    return pool.submit(icp_mod.align_prepared, p, icp_config or ICPConfig()), pool.submit(
-        ndt_mod.align_prepared, p, ndt_config or NDTConfig()
+    # Each channel on level caches of its own (`Prepared.with_own_caches`): the same levels whichever runs first.
+    return pool.submit(icp_mod.align_prepared, p.with_own_caches(), icp_config or ICPConfig()), pool.submit(
+        ndt_mod.align_prepared, p.with_own_caches(), ndt_config or NDTConfig()
     )
 
 
@@ -125,7 +126,7 @@ def run_channels(
             ("multiscale_ndt", ndt_mod.align_prepared, ndt_config),
         ):
             try:
-                results.append(fn(p, cfg))
+                results.append(fn(p.with_own_caches(), cfg))  # as in parallel: neither sees the other's levels
             except Exception as exc:  # a channel's bug must not lose the other channel's answer
                 results.append(_failed(method, init, exc, time.perf_counter() - t0))
         return results[0], results[1]

@@ -218,21 +218,33 @@ def fine_start(
 
 
 def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], config: PipelineConfig) -> dict[str, str]:
-    """The fine channels that turned further than `prior_max_rotation_deg` from a kept robot-pose prior, with why:
-    the fusion leaves them out. A robot reports the view to a degree or two, so a channel 60 deg off it walked along a
-    turn the geometry does not hold (a pump body about its bore), where the fusion's residual cannot tell the two
-    apart. When every channel walked off there is nothing to prefer: none is left out."""
+    """The fine channels that turned further than `prior_max_rotation_deg` from a coarse pose the robot vouches for
+    (the kept robot-pose prior, or a winner within `prior_agree_deg` of the robot pose as given), with why: the fusion
+    leaves them out. A robot reports the view to a degree or two, so a channel 60 deg off it walked along a turn the
+    geometry does not hold (a pump body about its bore), where the fusion's residual cannot tell the two apart. When
+    every channel walked off there is nothing to prefer: none is left out."""
     gate = config.prior_max_rotation_deg
-    if coarse.extra.get("chosen") != "prior" or gate is None:
+    prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+    if prior is None or gate is None:
         return {}
-    R_prior = coarse.T_target_source[:3, :3]
+    R_coarse = coarse.T_target_source[:3, :3]
+    if coarse.extra.get("chosen") == "prior":
+        what = "the kept robot-pose prior"
+    else:
+        # A winner where the robot says (a held-out demo pump body: the network 0.03 deg off, agreeing with the robot
+        # pose as given): NDT from there turns 20 deg about the bore (30 mm GT RMS off), and on voxel levels summed
+        # another way it walked 79 mm and out-scored ICP's 0.02 mm pose.
+        agree = se3.geodesic_rotation_error_deg(R_coarse, se3.from_list(prior["T_initial"])[:3, :3])
+        if agree > config.prior_agree_deg:
+            return {}
+        what = "the coarse pose the robot pose agrees with"
     out = {}
     for name, stage in channels.items():
         T = stage.T_target_source
         if se3.is_rigid(T, 1e-4):
-            turn = se3.geodesic_rotation_error_deg(T[:3, :3], R_prior)
+            turn = se3.geodesic_rotation_error_deg(T[:3, :3], R_coarse)
             if turn > gate:
-                out[name] = f"turned {turn:.0f} deg from the kept robot-pose prior (more than {gate:.0f})"
+                out[name] = f"turned {turn:.0f} deg from {what} (more than {gate:.0f})"
     return out if len(out) < len(channels) else {}
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -242,6 +241,15 @@ class Prepared:
         init = as_transform(init_T_target_source, "init_T_target_source")
         return dataclasses.replace(self, init_T_target_source=init, init_voxel_mm=init_voxel_mm)
 
+    def with_own_caches(self) -> Prepared:
+        """The same pair and guess with empty level caches of its own. A level is summed from the nearest finer level
+        already cached, so its points near the voxel walls depend on what was built before it: each fine channel
+        builds its levels on its own caches, as the flow's channel tasks do on the load task's copy of the pair, so
+        the two channels in threads never see each other's levels. On one shared cache NDT's levels, and its pose,
+        varied with the threads' timing (a weakly held demo gearbox housing: the fused pose 0.09 or 0.56 mm GT RMS
+        from run to run), and the flow's NDT ended 0.17 mm from `register`'s."""
+        return dataclasses.replace(self, _levels={}, _clouds={})
+
     def cached_clouds(self, key: tuple, make: Callable) -> tuple:
         """make() once per key: level clouds depend on the pair and the level, never on the initial guess."""
         if key not in self._clouds:
@@ -267,29 +275,16 @@ class Prepared:
         return float(np.mean(d2[:, 0] <= gate_mm**2))
 
     def level(self, which: str, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-        """(centroids, counts) of the source or target at this voxel, built from the finer level `_base_voxel` names
-        (or the raw cloud), so that its points depend on the voxel alone."""
+        """(centroids, counts) of the source or target at this voxel, built from the nearest finer cached level."""
         key = (which, round(voxel, 9))
         if key not in self._levels:
-            base_voxel = self._base_voxel(voxel)
-            if base_voxel is None:
-                base, weights = (self.source if which == "source" else self.target), None
+            finer = [v for (w, v) in list(self._levels) if w == which and v <= voxel / 1.9]
+            if finer:
+                base, weights = self._levels[(which, max(finer))]
             else:
-                base, weights = self.level(which, base_voxel)
+                base, weights = (self.source if which == "source" else self.target), None
             self._levels[key] = voxel_downsample(base, voxel, weights)
         return self._levels[key]
-
-    def _base_voxel(self, voxel: float) -> float | None:
-        """The level a coarser level is summed from: the largest 2^k x 2 spacings at most voxel / 1.9, None (the raw
-        cloud) below that. A fixed chain, not the nearest finer level in the cache: the two channels fill the cache
-        from two threads, and a level summed from whichever finer one happened to be there first moved its points
-        near the voxel walls, so NDT's pose varied from run to run with the threads' timing (on a weakly held demo
-        gearbox housing 0.62 or 0.65 mm GT RMS, and the fused pose 0.56 or 0.09 mm), and the flow's tasks, each
-        with its own copy of the cache, could disagree with `register`."""
-        unit = 2.0 * self.spacing_mm
-        if not unit > 0 or voxel / 1.9 < unit:
-            return None
-        return unit * 2.0 ** math.floor(math.log2(voxel / 1.9 / unit))
 
     def build(self, voxels: list[float], which: tuple[str, ...] = ("target", "source")) -> None:
         """Fill the cache fine to coarse so every level but the finest comes from a small cloud."""

@@ -6,6 +6,7 @@ import numpy as np
 import open3d as o3d
 import pytest
 
+from registration import se3
 from registration.preprocess import knn_index, nearest
 
 
@@ -49,22 +50,24 @@ def test_a_non_finite_query_is_a_clear_error():
         nearest(index, np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0]]))
 
 
-def test_a_level_is_the_same_whichever_levels_were_built_before_it():
-    # The ICP and NDT channels fill one pair's level cache from two threads; a level must not depend on which
-    # finer levels happened to be there first, or a pair registers differently from run to run.
+def test_each_channel_builds_its_levels_on_caches_of_its_own():
+    # A level is summed from the nearest finer level already cached. The coarse stage leaves its levels in the pair's
+    # cache, and the ICP and NDT threads fill it as they go: the channels must give what they give on a pair nobody
+    # has touched, as the flow's channel tasks see it, whatever was cached and whichever thread ran first.
+    from registration.channels import run_channels
     from registration.preprocess import prepare
+    from registration.synthetic import make_pair
 
-    rng = np.random.default_rng(0)
-    # A 300 x 200 mm plate with a 60 mm boss: a scan-like surface, about 1 mm spacing.
-    xy = rng.uniform([0, 0], [300, 200], size=(60_000, 2))
-    z = np.where(np.hypot(xy[:, 0] - 150, xy[:, 1] - 100) < 30, 25.0, 0.0) + rng.normal(0, 0.05, len(xy))
-    cloud = np.column_stack([xy, z])
-    fresh, used = prepare(cloud, cloud, None), prepare(cloud, cloud, None)
-    spacing = fresh.spacing_mm
-    for voxel in (2.3 * spacing, 5.1 * spacing, 11.7 * spacing):  # what another channel may have asked for first
-        used.level("source", voxel)
-    for voxel in (9.0 * spacing, 24.0 * spacing):
-        a, b = fresh.level("source", voxel), used.level("source", voxel)
-        np.testing.assert_array_equal(a[0], b[0])
-        np.testing.assert_array_equal(a[1], b[1])
-        assert a[1].sum() == len(fresh.source)  # every point counted once, whichever chain built it
+    pair = make_pair(7, n_points=20_000, noise_mm=0.05)
+    init = pair.T_target_source @ se3.make_T(se3.rotation_about_axis([0.3, 1.0, 0.2], 2.0), [1.5, -1.0, 0.5])
+    fresh = run_channels(
+        pair.source, pair.target, init, parallel=False, prepared=prepare(pair.source, pair.target, init)
+    )
+    used = prepare(pair.source, pair.target, init)
+    for voxel in (2.3, 5.1, 11.7):  # what the coarse stage or the other channel may have built first
+        used.level("source", voxel * used.spacing_mm)
+        used.level("target", voxel * used.spacing_mm)
+    for parallel in (False, True):
+        again = run_channels(pair.source, pair.target, init, parallel=parallel, prepared=used)
+        for a, b in zip(fresh, again, strict=True):
+            np.testing.assert_allclose(a.T_target_source, b.T_target_source, rtol=0, atol=1e-9, err_msg=a.method)
