@@ -40,17 +40,20 @@ def test_parallel_equals_sequential(pair):
         assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-3
 
 
-def test_a_prepared_pair_is_reused_and_gives_the_same_answer(pair):
+def test_a_prepared_pair_gives_the_answer_of_a_fresh_one(pair):
     init = se3.make_T(None, pair.target.mean(0) - pair.source.mean(0))
     p = prepare(pair.source, pair.target, None)
     fresh = run_channels(pair.source, pair.target, init, parallel=False)
     reused = run_channels(pair.source, pair.target, init, parallel=False, prepared=p)
-    assert p._clouds, "the ICP level clouds were cached on the shared preparation"
+    # Each channel builds its levels on caches of its own (Prepared.with_own_caches): the caller's stay as they were.
+    assert not p._levels and not p._clouds
     again = run_channels(pair.source, pair.target, init, parallel=False, prepared=p)
     for x, y, z in zip(fresh, reused, again, strict=True):
         assert metrics.gt_point_rmse_mm(pair.clean_source, x.T_target_source, y.T_target_source) < 1e-6
         assert metrics.gt_point_rmse_mm(pair.clean_source, y.T_target_source, z.T_target_source) < 1e-9
     # A prepared pair goes to Ray workers by pickle: the Open3D clouds stay behind, the voxel levels travel.
+    p.build([4.0, 8.0])
+    p.cached_clouds(("anything",), lambda: ("an Open3D cloud",))
     back = pickle.loads(pickle.dumps(p.with_init(init)))
     assert back._clouds == {} and back._levels and np.array_equal(back.init_T_target_source, init)
 
