@@ -272,11 +272,11 @@ class FusionConfig(Config):
     # On a sparse scan the polish's full-resolution minimum is biased by the target's sampling: the polished pose and
     # the channels' fusion are two estimates that fit alike (the polish is kept within polish_tolerance), and a move
     # of 0.3 mm RMS between them is 3x the precision a pair needs, so the pose cannot be claimed to it. On 720 `make
-    # demo` pairs (20k points, seeds 0-4) 0.75 left 4 pairs past 0.1 mm GT RMS unmarked, 3 of them polished 0.42-0.62
-    # mm (a bracket ICP had 3 um off, polished to 0.20 mm); at 0.3 those 3 are marked and 5 more (0.009-0.073 mm off:
-    # right, but not knowably so), 62 marked in all against 54. On dense scans the edges hold the minimum: on table
-    # 4's 64 pairs at 200k points the polish moved a noisy cover 0.69 mm onto the truth (0.67 -> 0.021 mm), so the
-    # review stays below polish_review_below_points.
+    # demo` pairs (20k points, seeds 0-4; before the channels' own level caches) 0.75 left 4 pairs past 0.1 mm GT RMS
+    # unmarked, 3 of them polished 0.42-0.62 mm (a bracket ICP had 3 um off, polished to 0.20 mm); at 0.3 those 3 are
+    # marked and 5 more (0.009-0.073 mm off: right, but not knowably so), 62 marked in all against 54. On dense scans
+    # the edges hold the minimum: on table 4's 64 pairs at 200k points the polish moved a noisy cover 0.69 mm onto
+    # the truth (0.67 -> 0.021 mm), so the review stays below polish_review_below_points.
     polish_review_mm: float = Field(
         0.3, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
     )
