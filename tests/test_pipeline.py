@@ -435,10 +435,11 @@ def test_fine_start_passes_the_verified_voxel_only_for_a_pose_the_coarse_stage_p
 
 def test_the_flows_tasks_register_a_pair_to_the_pose_register_gives(config, models, tmp_path):
     # A nightly run, a backfill from the UI and `medpnet register` must agree on a pair. The flow runs each stage as
-    # its own Ray task on a copy of the pair (each channel with only the load task's caches), `register` runs both
-    # channels in threads on one shared cache. On this held-out demo gearbox housing (20k points, weakly held) NDT's
-    # voxel levels once depended on what the cache held: the flow's NDT pose ended 0.17 mm from `register`'s, and
-    # `register`'s fused pose 0.09 or 0.56 mm off from run to run, with which thread built a level first.
+    # its own Ray task on a copy of the pair (each channel with only the load task's caches), `register` runs the
+    # stages in one process, the channels in two threads. On this held-out demo gearbox housing (20k points, weakly
+    # held), while both channels shared the cache the coarse stage had filled, NDT's voxel levels depended on what it
+    # held: the flow's NDT pose ended 0.17 mm from `register`'s, and `register`'s fused pose 0.09 or 0.56 mm off from
+    # run to run, with which thread built a level first.
     import pickle
     from datetime import date
 
@@ -465,3 +466,32 @@ def test_the_flows_tasks_register_a_pair_to_the_pose_register_gives(config, mode
     for name, stage in {"coarse": coarse, **channels, "fused": fused}.items():
         np.testing.assert_allclose(stage.T_target_source, res.stages[name].T_target_source, atol=1e-9, err_msg=name)
     assert (fused.extra.get("polish_review") is None) == (res.stages["fused"].extra.get("polish_review") is None)
+
+
+def test_a_channel_that_turns_away_from_a_winner_the_robot_agrees_with_is_left_out():
+    # The coarse stage's winner need not be the prior hypothesis itself: where it lies within prior_agree_deg of the
+    # robot pose as given, the robot vouches for it as well, and a channel that then turns past prior_max_rotation_deg
+    # walked along a symmetry (a held-out demo pump body: NDT 20 deg about the bore, 30 mm off, ICP 0.017 mm).
+    from registration.pipeline import prior_walk_offs
+    from registration.results import StageResult
+
+    config = PipelineConfig()
+    robot = se3.make_T(se3.rotation_about_axis([0, 0, 1], 30.0), [10.0, 0.0, 0.0])
+
+    def stage(T, **extra):
+        return StageResult("x", T, extra=extra)
+
+    def coarse_at(T):
+        return stage(T, chosen="network", hypotheses=[{"name": "prior", "T_initial": se3.as_list(robot)}])
+
+    near = se3.make_T(se3.rotation_about_axis([1, 0, 0], 2.0), [0, 0, 0]) @ robot  # 2 deg from the robot pose
+    walked = se3.make_T(se3.rotation_about_axis([0, 0, 1], 20.0), [0, 0, 0]) @ near
+    channels = {"icp": stage(near), "ndt": stage(walked)}
+    out = prior_walk_offs(coarse_at(near), channels, config)
+    assert list(out) == ["ndt"] and "20 deg from the coarse pose the robot pose agrees with" in out["ndt"]
+    # A winner the robot does not vouch for (30 deg from its pose), or no robot pose at all: nothing is left out.
+    far = se3.make_T(se3.rotation_about_axis([1, 0, 0], 30.0), [0, 0, 0]) @ robot
+    assert prior_walk_offs(coarse_at(far), {"icp": stage(far), "ndt": stage(walked)}, config) == {}
+    assert prior_walk_offs(stage(near, chosen="network", hypotheses=[]), channels, config) == {}
+    # Both channels walked off: nothing to prefer.
+    assert prior_walk_offs(coarse_at(near), {"icp": stage(walked), "ndt": stage(walked)}, config) == {}

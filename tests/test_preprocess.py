@@ -6,7 +6,6 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from registration import se3
 from registration.preprocess import knn_index, nearest
 
 
@@ -48,26 +47,3 @@ def test_a_non_finite_query_is_a_clear_error():
     index = knn_index(np.random.default_rng(0).uniform(0, 1, (50, 3)))
     with pytest.raises(ValueError, match="1 of 2 points are not finite"):
         nearest(index, np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0]]))
-
-
-def test_each_channel_builds_its_levels_on_caches_of_its_own():
-    # A level is summed from the nearest finer level already cached. The coarse stage leaves its levels in the pair's
-    # cache, and the ICP and NDT threads fill it as they go: the channels must give what they give on a pair nobody
-    # has touched, as the flow's channel tasks see it, whatever was cached and whichever thread ran first.
-    from registration.channels import run_channels
-    from registration.preprocess import prepare
-    from registration.synthetic import make_pair
-
-    pair = make_pair(7, n_points=20_000, noise_mm=0.05)
-    init = pair.T_target_source @ se3.make_T(se3.rotation_about_axis([0.3, 1.0, 0.2], 2.0), [1.5, -1.0, 0.5])
-    fresh = run_channels(
-        pair.source, pair.target, init, parallel=False, prepared=prepare(pair.source, pair.target, init)
-    )
-    used = prepare(pair.source, pair.target, init)
-    for voxel in (2.3, 5.1, 11.7):  # what the coarse stage or the other channel may have built first
-        used.level("source", voxel * used.spacing_mm)
-        used.level("target", voxel * used.spacing_mm)
-    for parallel in (False, True):
-        again = run_channels(pair.source, pair.target, init, parallel=parallel, prepared=used)
-        for a, b in zip(fresh, again, strict=True):
-            np.testing.assert_allclose(a.T_target_source, b.T_target_source, rtol=0, atol=1e-9, err_msg=a.method)
