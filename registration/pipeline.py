@@ -224,8 +224,7 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
     geometry does not hold (a pump body about its bore), where the fusion's residual cannot tell the two apart. When
     every channel walked off there is nothing to prefer: none is left out."""
     gate = config.prior_max_rotation_deg
-    prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
-    if prior is None or gate is None:
+    if gate is None:
         return {}
     R_coarse = coarse.T_target_source[:3, :3]
     if coarse.extra.get("chosen") == "prior":
@@ -234,6 +233,9 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
         # A winner where the robot says (a held-out demo pump body: the network 0.03 deg off, agreeing with the robot
         # pose as given): NDT from there turns 20 deg about the bore (30 mm GT RMS off), and on voxel levels summed
         # another way it walked 79 mm and out-scored ICP's 0.02 mm pose.
+        prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+        if prior is None:
+            return {}
         agree = se3.geodesic_rotation_error_deg(R_coarse, se3.from_list(prior["T_initial"])[:3, :3])
         if agree > config.prior_agree_deg:
             return {}
