@@ -157,9 +157,12 @@ def icp_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_nam
     from registration.pipeline import fine_start
 
     config = config_for(spec)
+    # On level caches of its own, as `register`'s channels: the same pose whether or not this worker's copy of the
+    # pair was shared with the coarse or NDT task (a task runner without Ray).
+    own = prepared(pair).with_own_caches()
     if coarse is None:
-        return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config.icp)
-    start, icp = fine_start(prepared(pair), coarse, config)  # as `register` starts it
+        return align_prepared(own.with_init(_seed(pair, coarse)), config.icp)
+    start, icp = fine_start(own, coarse, config)  # as `register` starts it
     return align_prepared(start, icp)
 
 
@@ -168,7 +171,7 @@ def ndt_task(pair: PairData, coarse: StageResult | None, spec: RunSpec, pair_nam
     """Multi-scale NDT seeded with the coarse transform (None: the pair's prior, for training triples)."""
     from registration.ndt import align_prepared
 
-    return align_prepared(prepared(pair).with_init(_seed(pair, coarse)), config_for(spec).ndt)
+    return align_prepared(prepared(pair).with_own_caches().with_init(_seed(pair, coarse)), config_for(spec).ndt)
 
 
 def _seed(pair: PairData, coarse: StageResult | None) -> np.ndarray:
