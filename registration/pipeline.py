@@ -129,6 +129,11 @@ def sample_mesh(
     return np.asarray(mesh.sample_points_uniformly(n).points)
 
 
+def _prior_hypothesis(coarse: StageResult) -> dict | None:
+    """The coarse stage's record of the robot-pose prior (`T_initial`: the pose as given), if one was passed."""
+    return next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+
+
 def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     """Keep the robot-pose hypothesis when it verifies within `prior_fitness_slack` of the winner, or when the winner
     is further than `prior_max_rotation_deg` from it and the prior verified in place (its short ICP moved it less
@@ -142,7 +147,7 @@ def _prefer_prior(coarse: StageResult, config: PipelineConfig) -> None:
     can. A prior that fits far worse than the winner (a wrong pose reported, another fixture) leaves the geometry's
     choice.
     """
-    prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+    prior = _prior_hypothesis(coarse)
     if prior is None or coarse.extra.get("chosen") == "prior":
         return
     # Its finest pose and fitness: where the stage re-scored the prior among the finalists, that pose (on a 200k-point
@@ -233,7 +238,7 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
         # A winner where the robot says (a held-out demo pump body: the network 0.03 deg off, agreeing with the robot
         # pose as given): NDT from there turns 20 deg about the bore (30 mm GT RMS off), and on voxel levels summed
         # another way it walked 79 mm and out-scored ICP's 0.02 mm pose.
-        prior = next((h for h in coarse.extra.get("hypotheses", []) if h.get("name") == "prior"), None)
+        prior = _prior_hypothesis(coarse)
         if prior is None:
             return {}
         agree = se3.geodesic_rotation_error_deg(R_coarse, se3.from_list(prior["T_initial"])[:3, :3])
