@@ -262,12 +262,19 @@ class FusionConfig(Config):
     # Two channels that end far apart and fit the target alike are two poses the fit cannot tell apart (a near-symmetric
     # part): the pick stands, and the pair is marked for a person's look. Over 320 table 4 pairs at 200k points, of the
     # 36 whose channels ended over 1 mm apart, one fitted within 1 % (0.3 %: a noisy pump body, ICP 139 mm off, the
-    # fusion took it); the next were 1.9 % (picked right) and 4 %.
+    # fusion took it); the next were 1.9 % (picked right) and 4 %; of bench coarse's 160 pipeline_prior pairs (200k
+    # points, robot prior) one fitted at 1.02 %, picked right (0.039 mm). On a sparse scan the residuals rank less: a
+    # `make demo` gearbox housing (20k points, seed 0, 2026-12-16) ended its channels 1.2 mm apart with residuals
+    # 1.06 % apart and the pose 0.19 mm off, unmarked at 1 %; at 2 % it is marked and no other of 720 demo pairs
+    # (seeds 0-4) is. So a target under polish_review_below_points is held to split_review_sparse_fraction.
     split_review_mm: float = Field(
         1.0, ge=0, description="channels further apart than this (largest point motion, mm) that fit alike: review"
     )
     split_review_fraction: float = Field(
         0.01, ge=0, description="... 'alike': residuals within this fraction of each other (0: never review)"
+    )
+    split_review_sparse_fraction: float = Field(
+        0.02, ge=0, description="... on a target of fewer points than polish_review_below_points (0: never review)"
     )
     # On a sparse scan the polish's full-resolution minimum is biased by the target's sampling: the polished pose and
     # the channels' fusion are two estimates that fit alike (the polish is kept within polish_tolerance), and a move
@@ -975,11 +982,14 @@ def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_c
     return gates
 
 
-def _split_review(scores: dict[str, float], disagreement: float, config: FusionConfig) -> str | None:
+def _split_review(scores: dict[str, float], disagreement: float, n_target: int, config: FusionConfig) -> str | None:
     """Why a person should look, where the channels end more than split_review_mm apart and their residuals differ by
-    under split_review_fraction: no residual can rank two such poses."""
+    under split_review_fraction (split_review_sparse_fraction on a sparse target): no residual can rank two such
+    poses."""
+    sparse = n_target < config.polish_review_below_points
+    fraction = config.split_review_sparse_fraction if sparse else config.split_review_fraction
     low, high = min(scores.values()), max(scores.values())
-    if disagreement <= config.split_review_mm or not low > 0 or high > low * (1.0 + config.split_review_fraction):
+    if disagreement <= config.split_review_mm or not low > 0 or fraction <= 0 or high > low * (1.0 + fraction):
         return None
     return (
         f"ICP and NDT ended {disagreement:.1f} mm apart (largest point motion) with residuals within "
@@ -1185,7 +1195,7 @@ def fuse_transforms(
     # channel left: nothing to disagree with); the target's extent also gives the referee and polish their spacing.
     extent = robust_extent_mm(np.asarray(target))
     disagreement = se3.max_motion_mm(valid["icp"], valid["ndt"], extent) if len(valid) == 2 else 0.0
-    split_review = _split_review(ch_scores, disagreement, config) if len(valid) == 2 else None
+    split_review = _split_review(ch_scores, disagreement, len(target), config) if len(valid) == 2 else None
     trusted = _trust_mlp(surface, check, blend, valid, config, disagreement) if pair is not None else None
     if trusted is not None:
         T, info = blend, trusted

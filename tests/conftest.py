@@ -39,6 +39,13 @@ def bracket_pair_the_polish_moves_off_icp():
 
 
 @pytest.fixture(scope="session")
+def gearbox_pair_whose_channels_fit_alike():
+    """The production day 2026-12-16 (seed 0): SYN39966-00000, views 2 -> 1, where ICP ends 0.025 mm off and NDT
+    0.64 mm, 1.2 mm apart with residuals 1.06 % apart."""
+    return demo_gearbox_pair(39_966)
+
+
+@pytest.fixture(scope="session")
 def gearbox_pair_on_one_face():
     """The production day 2026-12-14 (seed 0): SYN39964-00000, views 2 -> 1."""
     return demo_gearbox_pair(39_964)

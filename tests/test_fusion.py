@@ -499,7 +499,7 @@ def test_channels_far_apart_that_fit_alike_are_marked_for_review(views):
     icp, ndt = _stage("icp", T_gt), _stage("ndt", T_gt @ half_turn)
     # Two samplings of the box score 2-3 % apart at either pose (their edges differ); a scan's noise evens that out
     # (the noisy pump body of the table 4 pairs: 0.3 %), so this test allows 5 %.
-    config = FusionConfig(use_model=False, split_review_fraction=0.05)
+    config = FusionConfig(use_model=False, split_review_fraction=0.05, split_review_sparse_fraction=0.05)
     fused = fuse_transforms(source, target, icp, ndt, config)
     scores = fused.extra["channel_scores_mm"]
     assert max(scores.values()) < 1.05 * min(scores.values())

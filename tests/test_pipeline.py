@@ -172,6 +172,23 @@ def test_a_sparse_pose_polished_past_three_times_the_precision_is_marked(
     assert res.review is not None and "the full-resolution polish moved the pose" in res.review, res.review
 
 
+def test_channels_a_millimetre_apart_whose_residuals_differ_by_under_two_percent_are_marked(
+    config, models, gearbox_pair_whose_channels_fit_alike
+):
+    # A demo gearbox housing (20k points): ICP ends 0.025 mm off, NDT 0.64 mm, 1.2 mm apart, and their residuals are
+    # 1.06 % apart: past the 1 % that dense scans are held to, but on a scan this sparse no ranking. The pose ended
+    # 0.19 mm off and must not pass unmarked.
+    source, target, truth, prior = gearbox_pair_whose_channels_fit_alike
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    gt = {k: metrics.gt_point_rmse_mm(source, res.stages[k].T_target_source, truth) for k in ("icp", "ndt")}
+    assert gt["icp"] < 0.05 and gt["ndt"] > 0.5, gt
+    scores = res.stages["fused"].extra["channel_scores_mm"]
+    ratio = max(scores.values()) / min(scores.values())
+    assert 1.0 + config.fusion.split_review_fraction < ratio < 1.0 + config.fusion.split_review_sparse_fraction, scores
+    assert res.review is not None and "ICP and NDT ended 1.2 mm apart" in res.review, res.review
+
+
 def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_at_the_verified_voxel(config, models):
     # `bench coarse`'s uniform-SO(3) pair 87 at 200k points a view (a pump body), the robot pose 2 deg off: from the
     # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,
