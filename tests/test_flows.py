@@ -1,7 +1,8 @@
 """The flows on a real Prefect server and a real two-node Ray cluster, both on loopback (one of each per module).
 
 Order matters and is fixed by the file: the served backfill (schema, catalog, archive, a corrupt scan), then pairs
-discovered from sensor logs (a corrupt log), then the flow killed mid-run and rerun, then the Ray worker node killed
+discovered from sensor logs (a corrupt log), then the served retraining deployments, then the flow killed mid-run
+and rerun, then the Ray worker node killed
 mid-batch (which leaves the cluster one node short).
 """
 
@@ -343,6 +344,60 @@ def test_sensor_logs_in_the_window_run_through_the_flow(stack, api):
     # The next night's run of the same window skips what is done (same keys), and retries only the failure.
     again = reprocess(window=ReprocessWindow(date_from=day), workdir=str(work))
     assert again["skipped"] == len(done) and again["done"] == 0 and corrupt.pair_id in again["failures"]
+
+
+def test_served_retraining_deployments_register_a_challenger_and_promote_only_a_better_one(stack, api):
+    """The two scheduled retrainings, run as the UI's "Run" button runs them (a served deployment, tiny budgets):
+    each trains on the Ray cluster, registers a challenger with its held-out scores beside the champion's on the same
+    data, and promotes it only if it scores lower."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+    from prefect.deployments import run_deployment
+
+    from flows import train_coarse, train_fusion
+    from registration.coarse.model import load_coarse_model
+    from registration.fusion import load_fusion_model
+    from storage.models import ModelRegistry
+
+    work = stack.root / "work"
+    registry = ModelRegistry(work / "models")
+    before = {name: (registry.versions(name), registry.champion(name)[0]) for name in ("coarse", "fusion")}
+    serve = stack.spawn([str(BIN / "medpnet"), "serve", "--workdir", str(work)], "serve-retrain.log")
+    try:
+        runs = {
+            "coarse": run_deployment(
+                "train-coarse/retrain-coarse",
+                parameters={"minutes": 0.5, "steps": 10, "train_pairs": 4, "seed": 101},
+                timeout=600,
+            ),
+            "fusion": run_deployment(
+                "train-fusion/retrain-fusion",
+                parameters={"n_triples": 6, "held_out": 3, "points_per_view": [2000, 4000]},
+                timeout=600,
+            ),
+        }
+    finally:
+        _stop(serve)
+    log = (stack.root / "serve-retrain.log").read_text()[-6000:]
+    for name, score, load in (
+        ("coarse", lambda m: m["held_out"], load_coarse_model),
+        ("fusion", lambda m: m["held_out_vs_champion"], load_fusion_model),
+    ):
+        assert runs[name].state.is_completed(), (name, runs[name].state, log)
+        versions, champion_before = before[name]
+        assert len(registry.versions(name)) == len(versions) + 1, (name, registry.versions(name), versions)
+        challenger = registry.latest(name)
+        load(challenger.weights)  # the registered file loads (weights_only) as the pipeline would load it
+        scores = score(challenger.metadata)
+        key = "mean_rot_err_deg" if name == "coarse" else "held_out_loss"
+        better = scores["challenger"][key] < scores["champion"][key]
+        assert challenger.metadata["parent"] == champion_before
+        assert registry.champion(name)[0] == (challenger.version if better else champion_before), (name, scores)
+    with get_client(sync_client=True) as client:
+        keys = [train_coarse.ARTIFACT_KEY, train_fusion.ARTIFACT_KEY]
+        art = client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=keys)))
+    text = "\n".join(a.data for a in art)
+    assert "# Coarse retraining: " in text and "# Fusion retraining: " in text and "Promoted: **" in text
 
 
 def test_flow_killed_mid_run_reruns_only_the_rest(stack, api):
