@@ -364,6 +364,8 @@ def test_served_retraining_deployments_register_a_challenger_and_promote_only_a_
     before = {name: (registry.versions(name), registry.champion(name)[0]) for name in ("coarse", "fusion")}
     serve = stack.spawn([str(BIN / "medpnet"), "serve", "--workdir", str(work)], "serve-retrain.log")
     try:
+        names = ("train-coarse/retrain-coarse", "train-fusion/retrain-fusion")
+        _wait(lambda: all(_deployment(api, n) for n in names), 180, "the served retraining deployments", every=2)
         runs = {
             "coarse": run_deployment(
                 "train-coarse/retrain-coarse",
