@@ -8,7 +8,7 @@ SYSSTAMP := /var/lib/medpnet-sysdeps
 SYS_PKGS := libusb-1.0-0 libvulkan1 mesa-vulkan-drivers
 WORKDIR ?= medpnet-demo
 
-.PHONY: setup sysdeps demo test lint bench-quick bench-deps report clean
+.PHONY: setup sysdeps demo test lint bench-quick bench-deps report weights-coarse weights-edcp weights-dcpv2 weights-fusion clean
 
 setup: sysdeps $(STAMP)
 
@@ -56,6 +56,36 @@ bench-deps:
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq pcl-tools >/dev/null; \
 	fi
+
+# The shipped weights from nothing, on CPU. Coarse (~2 h on 2 cores): Efficient DCP and the DCP-v2 baseline side by side,
+# one torch thread each, on the same budget: the 60-minute base run (384 points, DCP's head), then the 45-minute
+# fine-tune from it (a new pool, 640 points, through the robust head). Each in its own work dir (checkpoints, pools):
+# resumable, and no two processes write one pool file. Progress: out/train-*.jsonl. The budgets are wall clock, so a
+# faster machine takes more steps. Fusion: `medpnet train fusion` (~11 min).
+BASE_MINUTES ?= 60
+FT_MINUTES   ?= 45
+TRAIN_PAIRS  ?= 1000
+WEIGHTS_OUT  ?= registration/weights
+FT_ARGS = --seed 1 --n-points 640 --train-head robust --lr 3e-4 --lr-min 1e-5 --minutes $(FT_MINUTES) --threads 1 \
+	--train-pairs $(TRAIN_PAIRS) --quiet --out $(WEIGHTS_OUT)
+
+weights-coarse: setup
+	$(MAKE) -j2 weights-edcp weights-dcpv2
+
+weights-edcp: setup
+	$(BIN)/medpnet train coarse --out out/base --minutes $(BASE_MINUTES) --threads 1 --train-pairs $(TRAIN_PAIRS) \
+	  --work-dir out/train-coarse-edcp --log-file out/train-edcp.jsonl --quiet
+	$(BIN)/medpnet train coarse --init out/base/edcp-v2.pt --name edcp-v3 $(FT_ARGS) \
+	  --work-dir out/train-coarse-edcp --log-file out/train-edcp.jsonl
+
+weights-dcpv2: setup
+	$(BIN)/medpnet train coarse --attention dot --out out/base --minutes $(BASE_MINUTES) --threads 1 \
+	  --train-pairs $(TRAIN_PAIRS) --work-dir out/train-coarse-dcpv2 --log-file out/train-dcpv2.jsonl --quiet
+	$(BIN)/medpnet train coarse --attention dot --init out/base/dcpv2-v2.pt --name dcpv2-v3 $(FT_ARGS) \
+	  --work-dir out/train-coarse-dcpv2 --log-file out/train-dcpv2.jsonl
+
+weights-fusion: setup
+	$(BIN)/medpnet train fusion --out $(WEIGHTS_OUT)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
