@@ -288,7 +288,10 @@ class FusionConfig(Config):
         0.3, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
     )
     polish_review_below_points: int = Field(
-        50_000, ge=0, description="... a target of fewer points than this: where the polish's minimum is biased"
+        50_000,
+        ge=0,
+        description="... a target of fewer points than this: where the polish's minimum is biased (also where "
+        "split_review_sparse_fraction applies)",
     )
 
 
@@ -982,12 +985,16 @@ def _refine_gates(disagreement: float, spacing: float, config: FusionConfig, n_c
     return gates
 
 
+def _sparse(n_target: int, config: FusionConfig) -> bool:
+    """A target too sparse for its residuals to rank poses 0.1 mm apart (the reviews' polish_review_below_points)."""
+    return n_target < config.polish_review_below_points
+
+
 def _split_review(scores: dict[str, float], disagreement: float, n_target: int, config: FusionConfig) -> str | None:
     """Why a person should look, where the channels end more than split_review_mm apart and their residuals differ by
     under split_review_fraction (split_review_sparse_fraction on a sparse target): no residual can rank two such
     poses."""
-    sparse = n_target < config.polish_review_below_points
-    fraction = config.split_review_sparse_fraction if sparse else config.split_review_fraction
+    fraction = config.split_review_sparse_fraction if _sparse(n_target, config) else config.split_review_fraction
     low, high = min(scores.values()), max(scores.values())
     if disagreement <= config.split_review_mm or not low > 0 or fraction <= 0 or high > low * (1.0 + fraction):
         return None
@@ -1001,8 +1008,7 @@ def _split_review(scores: dict[str, float], disagreement: float, n_target: int, 
 def _polish_review(polish_info: dict, n_target: int, spacing_mm: float, config: FusionConfig) -> str | None:
     """Why a person should look, where a kept polish moved the fused pose past polish_review_mm on a sparse target."""
     moved = polish_info.get("moved_mm", 0.0) if polish_info.get("kept") else 0.0
-    sparse = n_target < config.polish_review_below_points
-    if config.polish_review_mm <= 0 or not sparse or moved <= config.polish_review_mm:
+    if config.polish_review_mm <= 0 or not _sparse(n_target, config) or moved <= config.polish_review_mm:
         return None
     return (
         f"the full-resolution polish moved the pose {moved:.2f} mm (RMS) from the channels' fusion on a sparse scan "
