@@ -72,17 +72,14 @@ FT_ARGS = --seed 1 --n-points 640 --train-head robust --lr 3e-4 --lr-min 1e-5 --
 weights-coarse: setup
 	$(MAKE) -j2 weights-edcp weights-dcpv2
 
-weights-edcp: setup
-	$(BIN)/medpnet train coarse --out out/base --minutes $(BASE_MINUTES) --threads 1 --train-pairs $(TRAIN_PAIRS) \
-	  --work-dir out/train-coarse-edcp --log-file out/train-edcp.jsonl --quiet
-	$(BIN)/medpnet train coarse --init out/base/edcp-v2.pt --name edcp-v3 $(FT_ARGS) \
-	  --work-dir out/train-coarse-edcp --log-file out/train-edcp.jsonl
-
-weights-dcpv2: setup
-	$(BIN)/medpnet train coarse --attention dot --out out/base --minutes $(BASE_MINUTES) --threads 1 \
-	  --train-pairs $(TRAIN_PAIRS) --work-dir out/train-coarse-dcpv2 --log-file out/train-dcpv2.jsonl --quiet
-	$(BIN)/medpnet train coarse --attention dot --init out/base/dcpv2-v2.pt --name dcpv2-v3 $(FT_ARGS) \
-	  --work-dir out/train-coarse-dcpv2 --log-file out/train-dcpv2.jsonl
+# The two networks differ only in their attention; the CLI names their base weights <net>-v2.
+ATTENTION_edcp  :=
+ATTENTION_dcpv2 := --attention dot
+weights-edcp weights-dcpv2: weights-%: setup
+	$(BIN)/medpnet train coarse $(ATTENTION_$*) --out out/base --minutes $(BASE_MINUTES) --threads 1 \
+	  --train-pairs $(TRAIN_PAIRS) --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl --quiet
+	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v2.pt --name $*-v3 $(FT_ARGS) \
+	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
 
 weights-fusion: setup
 	$(BIN)/medpnet train fusion --out $(WEIGHTS_OUT)
