@@ -2,8 +2,7 @@
 
 Order matters and is fixed by the file: the served backfill (schema, catalog, archive, a corrupt scan), then pairs
 discovered from sensor logs (a corrupt log), then the served retraining deployments, then the flow killed mid-run
-and rerun, then the Ray worker node killed
-mid-batch (which leaves the cluster one node short).
+and rerun, then the Ray worker node killed mid-batch (which leaves the cluster one node short).
 """
 
 from __future__ import annotations
