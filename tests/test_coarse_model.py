@@ -320,6 +320,26 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     assert model.metadata["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
     bad = CliRunner().invoke(app, [*args, "--train-head", "soft"])
     assert bad.exit_code != 0 and "--train-head must be dcp or robust" in bad.output
+    weighted = CliRunner().invoke(app, [*args, "--name", "edcp-pumps", "--family-weight", "pump_body=2.5"])
+    assert weighted.exit_code == 0, weighted.output
+    model = load_coarse_model(tmp_path / "w" / "edcp-pumps.pt")
+    assert model.metadata["train_config"]["data"]["family_weights"] == {"pump_body": 2.5}
+    bad = CliRunner().invoke(app, [*args, "--family-weight", "pump=2"])
+    assert bad.exit_code != 0 and "families are" in bad.output and "Traceback" not in bad.output
+
+
+def test_a_weighted_pool_draws_its_families_in_proportion_and_the_default_pool_is_unchanged():
+    from registration.coarse.train import pool_families
+    from registration.synthetic.parts import FAMILIES
+
+    assert pool_families("train", 5, DataConfig()) == [None] * 5  # make_pair's own draw: the pools as before
+    drawn = pool_families("train", 4000, DataConfig(family_weights={"pump_body": 3.0, "cover": 0.0}))
+    share = {f: drawn.count(f) / len(drawn) for f in FAMILIES}
+    assert share["cover"] == 0 and abs(share["pump_body"] - 3 / 6) < 0.03
+    assert all(abs(share[f] - 1 / 6) < 0.03 for f in ("gearbox_housing", "bracket", "manifold"))
+    assert drawn == pool_families("train", 4000, DataConfig(family_weights={"pump_body": 3.0, "cover": 0.0}))
+    with pytest.raises(ValueError, match="families are"):
+        DataConfig(family_weights={"pump_body": 0.0, **{f: 0.0 for f in FAMILIES}})
 
 
 def test_a_pose_can_be_sampled_at_two_point_counts():

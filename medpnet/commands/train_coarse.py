@@ -25,6 +25,9 @@ def train_coarse(
     train_head: str = typer.Option(
         "dcp", "--train-head", help="Head the loss goes through: dcp (DCP's) or robust (the inference head)."
     ),
+    family_weight: list[str] = typer.Option(
+        None, "--family-weight", help="FAMILY=W: that part family's relative weight in the train pool (others 1)."
+    ),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
     log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
@@ -33,13 +36,25 @@ def train_coarse(
     """Train the coarse network on generated die-cast pairs (table 1 protocol); resumes from its checkpoint."""
     from medpnet.progress import bar
     from registration.coarse.model import HeadConfig
-    from registration.coarse.train import TrainConfig, train
+    from registration.coarse.train import DataConfig, TrainConfig, train
 
     if attention not in ("efficient", "dot"):
         raise typer.BadParameter(f"--attention must be efficient or dot, got {attention!r}")
     if train_head not in ("dcp", "robust"):
         raise typer.BadParameter(f"--train-head must be dcp or robust, got {train_head!r}")
+    weights = {}
+    for item in family_weight or []:
+        fam, _, w = item.partition("=")
+        try:
+            weights[fam] = float(w)
+        except ValueError:
+            raise typer.BadParameter(f"--family-weight takes FAMILY=W, got {item!r}") from None
+    try:
+        data = DataConfig(family_weights=weights or None)
+    except ValueError as e:  # pydantic's ValidationError: say it as the option's error, not a traceback
+        raise typer.BadParameter(str(e.errors()[0]["msg"]), param_hint="--family-weight") from None
     cfg = TrainConfig(
+        data=data,
         net=TrainConfig().net.model_copy(update={"attention": attention}),
         name=name or ("edcp-v2" if attention == "efficient" else "dcpv2-v2"),
         minutes=minutes,

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from registration import metrics, se3
 from registration.coarse.model import (
@@ -46,6 +46,22 @@ class DataConfig(Config):
     max_translation_mm: float = Field(150.0, description="each translation component U[-this, this]")
     scale_range: tuple[float, float] = Field((0.95, 1.05))
     centre: str = Field("per_cloud", description="per_cloud or common (see normalise_pair)")
+    family_weights: dict[str, float] | None = Field(
+        None,
+        description="relative weight of each part family in the pool (unlisted: 1); None draws them as make_pair "
+        "does, uniformly. Pump bodies, whose turn about the bore shows in few points, carry most of the error.",
+    )
+
+    @field_validator("family_weights")
+    @classmethod
+    def _known_families(cls, v):
+        if v is not None:
+            from registration.synthetic.parts import FAMILIES
+
+            unknown = sorted(set(v) - set(FAMILIES))
+            if unknown or any(w < 0 for w in v.values()) or not any(v.get(f, 1.0) > 0 for f in FAMILIES):
+                raise ValueError(f"family_weights {v}: families are {FAMILIES}, weights >= 0, not all 0")
+        return v
 
 
 class TrainConfig(Config):
@@ -85,6 +101,18 @@ class TrainConfig(Config):
 # ---- data ----------------------------------------------------------------------------------------------------
 
 
+def pool_families(split: str, n: int, data: DataConfig, seed: int = 0) -> list[str | None]:
+    """The part family of each pool pair: drawn by `data.family_weights`, or None (make_pair draws it from the
+    pair seed, uniformly), so an unweighted pool is the pairs it always was."""
+    if data.family_weights is None:
+        return [None] * n
+    from registration.synthetic.parts import FAMILIES
+
+    w = np.array([data.family_weights.get(f, 1.0) for f in FAMILIES])
+    draw = np.random.default_rng([seed, SPLIT_SEEDS[split], 1]).choice(len(FAMILIES), n, p=w / w.sum())
+    return [FAMILIES[k] for k in draw]
+
+
 def make_pool(split: str, n: int, data: DataConfig, cache_dir: Path | None, progress=None, seed: int = 0) -> list:
     """n base pairs of a split as (source_in_target_frame, target) arrays; cached as one .npz per config."""
     from registration.synthetic import make_pair  # imported here: the net and loss need no generator
@@ -99,10 +127,12 @@ def make_pool(split: str, n: int, data: DataConfig, cache_dir: Path | None, prog
         z = np.load(path)
         return [(z[f"s{i}"], z[f"t{i}"]) for i in range(n)]
     rng = np.random.default_rng([seed, SPLIT_SEEDS[split]])
+    families = pool_families(split, n, data, seed)
     pool = []
     for i in range(n):
         pair = make_pair(
             SPLIT_SEEDS[split] + seed * 100_000 + i,
+            family=families[i],
             n_points=data.points_per_view,
             noise_mm=float(rng.uniform(*data.noise_mm)),
             min_overlap=data.min_overlap,
@@ -233,7 +263,14 @@ def train(
     if pools is None:
         pools = (
             make_pool("train", cfg.train_pairs, cfg.data, work_dir / "pools", seed=cfg.seed),
-            make_pool("val", cfg.val_pairs, cfg.data, work_dir / "pools", seed=cfg.seed),
+            # Model selection scores the families as they come, whatever the train pool's weighting.
+            make_pool(
+                "val",
+                cfg.val_pairs,
+                cfg.data.model_copy(update={"family_weights": None}),
+                work_dir / "pools",
+                seed=cfg.seed,
+            ),
         )
     train_pool, val_pool = pools
     pool_seconds = time.time() - t_pool
