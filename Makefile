@@ -57,17 +57,20 @@ bench-deps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq pcl-tools >/dev/null; \
 	fi
 
-# The shipped weights from nothing, on CPU. Coarse (~2 h on 2 cores): Efficient DCP and the DCP-v2 baseline side by side,
-# one torch thread each, on the same budget: the 60-minute base run (384 points, DCP's head), then the 45-minute
-# fine-tune from it (a new pool, 640 points, through the robust head). Each in its own work dir (checkpoints, pools):
-# resumable, and no two processes write one pool file. Progress: out/train-*.jsonl. The budgets are wall clock, so a
-# faster machine takes more steps. Fusion: `medpnet train fusion` (~11 min).
+# The shipped weights from nothing, on CPU. Coarse (~3.5 h on 2 cores): Efficient DCP and the DCP-v2 baseline side by
+# side, one torch thread each, on the same budget: the 60-minute base run (v2: 384 points, DCP's head), the 45-minute
+# fine-tune from it (v3: a new pool, 640 points, through the robust head), then the 90-minute one from that (v4, shipped:
+# a third pool with pump bodies weighted 2.5, lr 2e-4). Each network in its own work dir (checkpoints, pools): resumable,
+# and no two processes write one pool file. Progress: out/train-*.jsonl. The budgets are wall clock, so a faster
+# machine takes more steps. Fusion: `medpnet train fusion` (~11 min).
 BASE_MINUTES ?= 60
 FT_MINUTES   ?= 45
+FT2_MINUTES  ?= 90
 TRAIN_PAIRS  ?= 1000
 WEIGHTS_OUT  ?= registration/weights
-FT_ARGS = --seed 1 --n-points 640 --train-head robust --lr 3e-4 --lr-min 1e-5 --minutes $(FT_MINUTES) --threads 1 \
-	--train-pairs $(TRAIN_PAIRS) --quiet --out $(WEIGHTS_OUT)
+FT_COMMON = --n-points 640 --train-head robust --lr-min 1e-5 --threads 1 --train-pairs $(TRAIN_PAIRS) --quiet
+FT_ARGS  = --seed 1 --lr 3e-4 --minutes $(FT_MINUTES) $(FT_COMMON) --out out/base
+FT2_ARGS = --seed 3 --lr 2e-4 --minutes $(FT2_MINUTES) --family-weight pump_body=2.5 $(FT_COMMON) --out $(WEIGHTS_OUT)
 
 weights-coarse: setup
 	$(MAKE) -j2 weights-edcp weights-dcpv2
@@ -79,6 +82,8 @@ weights-edcp weights-dcpv2: weights-%: setup
 	$(BIN)/medpnet train coarse $(ATTENTION_$*) --out out/base --minutes $(BASE_MINUTES) --threads 1 \
 	  --train-pairs $(TRAIN_PAIRS) --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl --quiet
 	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v2.pt --name $*-v3 $(FT_ARGS) \
+	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
+	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v3.pt --name $*-v4 $(FT2_ARGS) \
 	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
 
 weights-fusion: setup

@@ -314,7 +314,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     torch.set_num_threads(1)
     t_start = time.time()
     weights = shipped_weights_path().parent
-    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v3.pt")}
+    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v4.pt")}
     models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
     models["efficient_dcp_dcp_head"] = models["efficient_dcp"]

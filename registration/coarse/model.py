@@ -414,11 +414,11 @@ def _check_cloud(points, name: str) -> np.ndarray:
 
 # ---- weights on disk -----------------------------------------------------------------------------------------
 
-SHIPPED_NAME = "edcp-v3.pt"
+SHIPPED_NAME = "edcp-v4.pt"
 
 
 def shipped_weights_path() -> Path:
-    """registration/weights/edcp-v3.pt inside the installed package (no setup needed)."""
+    """registration/weights/edcp-v4.pt inside the installed package (no setup needed)."""
     return Path(str(resources.files("registration") / "weights" / SHIPPED_NAME))
 
 
