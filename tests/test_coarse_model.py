@@ -234,7 +234,8 @@ def test_the_robust_head_beats_dcps_head_with_the_shipped_weights():
 
 def test_passes_that_do_not_settle_fall_back_to_the_first():
     # Two of the validation pairs the threshold was chosen on (drawn as bench coarse's table 1 pairs): on a pump body
-    # the passes walk about its bore (4.9, 27, 60 deg off); on a bracket they settle (6.0, 0.5, 0.9 deg off).
+    # the passes walk about its bore (v4 weights: 3.8, 13.9, 21.7 deg off; v3: 4.9, 27, 60); on a bracket they settle
+    # (6.2 -> 0.3 deg off after three).
     from registration.synthetic import make_pair
 
     model = load_coarse_model()
@@ -245,7 +246,7 @@ def test_passes_that_do_not_settle_fall_back_to_the_first():
         settled = model.predict(p.source, p.target, **SETTLED_PASSES)
         err = {k: metrics.rotation_error_deg(T, p.T_target_source) for k, T in (("1", one), ("3", three))}
         if family == "pump_body":
-            assert err["3"] > 30.0 and err["1"] < 10.0, err
+            assert err["3"] > 15.0 and err["1"] < 10.0, err
             np.testing.assert_allclose(settled, one)
         else:
             assert err["3"] < 2.0 < err["1"], err
