@@ -56,12 +56,17 @@ class DataConfig(Config):
     @classmethod
     def _known_families(cls, v):
         if v is not None:
-            from registration.synthetic.parts import FAMILIES
-
-            unknown = sorted(set(v) - set(FAMILIES))
-            if unknown or any(w < 0 for w in v.values()) or not any(v.get(f, 1.0) > 0 for f in FAMILIES):
-                raise ValueError(f"family_weights {v}: families are {FAMILIES}, weights >= 0, not all 0")
+            families, w = _family_weights(v)
+            if set(v) - set(families) or (w < 0).any() or not (w > 0).any():
+                raise ValueError(f"family_weights {v}: families are {families}, weights >= 0, not all 0")
         return v
+
+
+def _family_weights(weights: dict[str, float]) -> tuple[tuple[str, ...], np.ndarray]:
+    """The families and each one's weight (unlisted: 1), in FAMILIES order."""
+    from registration.synthetic.parts import FAMILIES  # here: the net and loss need no generator
+
+    return FAMILIES, np.array([weights.get(f, 1.0) for f in FAMILIES], dtype=float)
 
 
 class TrainConfig(Config):
@@ -106,11 +111,9 @@ def pool_families(split: str, n: int, data: DataConfig, seed: int = 0) -> list[s
     pair seed, uniformly), so an unweighted pool is the pairs it always was."""
     if data.family_weights is None:
         return [None] * n
-    from registration.synthetic.parts import FAMILIES
-
-    w = np.array([data.family_weights.get(f, 1.0) for f in FAMILIES])
-    draw = np.random.default_rng([seed, SPLIT_SEEDS[split], 1]).choice(len(FAMILIES), n, p=w / w.sum())
-    return [FAMILIES[k] for k in draw]
+    families, w = _family_weights(data.family_weights)
+    draw = np.random.default_rng([seed, SPLIT_SEEDS[split], 1]).choice(len(families), n, p=w / w.sum())
+    return [families[k] for k in draw]
 
 
 def make_pool(split: str, n: int, data: DataConfig, cache_dir: Path | None, progress=None, seed: int = 0) -> list:
