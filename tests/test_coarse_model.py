@@ -321,10 +321,13 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     assert model.metadata["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
     bad = CliRunner().invoke(app, [*args, "--train-head", "soft"])
     assert bad.exit_code != 0 and "--train-head must be dcp or robust" in bad.output
-    weighted = CliRunner().invoke(app, [*args, "--name", "edcp-pumps", "--family-weight", "pump_body=2.5"])
+    weighted = CliRunner().invoke(
+        app, [*args, "--name", "edcp-pumps", "--family-weight", "pump_body=2.5", "--val-pairs", "3"]
+    )
     assert weighted.exit_code == 0, weighted.output
     model = load_coarse_model(tmp_path / "w" / "edcp-pumps.pt")
     assert model.metadata["train_config"]["data"]["family_weights"] == {"pump_body": 2.5}
+    assert model.metadata["train_config"]["val_pairs"] == 3 and list((tmp_path / "work").glob("**/pool-val-3-*"))
     bad = CliRunner().invoke(app, [*args, "--family-weight", "pump=2"])
     assert bad.exit_code != 0 and "families are" in bad.output and "Traceback" not in bad.output
 
