@@ -328,6 +328,8 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     model = load_coarse_model(tmp_path / "w" / "edcp-pumps.pt")
     assert model.metadata["train_config"]["data"]["family_weights"] == {"pump_body": 2.5}
     assert model.metadata["train_config"]["val_pairs"] == 3 and list((tmp_path / "work").glob("**/pool-val-3-*"))
+    bad = CliRunner().invoke(app, [*args, "--val-pairs", "0"])
+    assert bad.exit_code != 0 and "--val-pairs" in bad.output and "Traceback" not in bad.output
     bad = CliRunner().invoke(app, [*args, "--family-weight", "pump=2"])
     assert bad.exit_code != 0 and "families are" in bad.output and "Traceback" not in bad.output
 
