@@ -26,7 +26,14 @@ from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
-from registration.coarse.model import DCP_HEAD, SETTLED_PASSES, HeadConfig, load_coarse_model, shipped_weights_path
+from registration.coarse.model import (
+    BASELINE_NAME,
+    DCP_HEAD,
+    SETTLED_PASSES,
+    HeadConfig,
+    load_coarse_model,
+    shipped_weights_path,
+)
 from registration.coarse.stage import fine_score
 from registration.coarse.train import SPLIT_SEEDS
 from registration.preprocess import prepare
@@ -314,7 +321,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     torch.set_num_threads(1)
     t_start = time.time()
     weights = shipped_weights_path().parent
-    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / "dcpv2-v4.pt")}
+    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / BASELINE_NAME)}
     models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
     models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
     models["efficient_dcp_dcp_head"] = models["efficient_dcp"]

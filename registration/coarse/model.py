@@ -415,6 +415,8 @@ def _check_cloud(points, name: str) -> np.ndarray:
 # ---- weights on disk -----------------------------------------------------------------------------------------
 
 SHIPPED_NAME = "edcp-v4.pt"
+# The DCP-v2 baseline trained on the same budget and recipe (bench coarse's ablation): bumped with SHIPPED_NAME.
+BASELINE_NAME = "dcpv2-v4.pt"
 
 
 def shipped_weights_path() -> Path:
