@@ -322,11 +322,15 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     bad = CliRunner().invoke(app, [*args, "--train-head", "soft"])
     assert bad.exit_code != 0 and "--train-head must be dcp or robust" in bad.output
     weighted = CliRunner().invoke(
-        app, [*args, "--name", "edcp-pumps", "--family-weight", "pump_body=2.5", "--val-pairs", "3"]
+        app,
+        [*args, "--name", "edcp-pumps", "--family-weight", "pump_body=2.5", "--val-pairs", "3", "--sampling", "fps"],
     )
     assert weighted.exit_code == 0, weighted.output
     model = load_coarse_model(tmp_path / "w" / "edcp-pumps.pt")
     assert model.metadata["train_config"]["data"]["family_weights"] == {"pump_body": 2.5}
+    assert model.metadata["sampling"] == "fps"  # and predict draws its points so by default
+    bad = CliRunner().invoke(app, [*args, "--sampling", "grid"])
+    assert bad.exit_code != 0 and "--sampling must be random or fps" in bad.output
     assert model.metadata["train_config"]["val_pairs"] == 3 and list((tmp_path / "work").glob("**/pool-val-3-*"))
     bad = CliRunner().invoke(app, [*args, "--val-pairs", "0"])
     assert bad.exit_code != 0 and "--val-pairs" in bad.output and "Traceback" not in bad.output
@@ -348,13 +352,42 @@ def test_a_weighted_pool_draws_its_families_in_proportion_and_the_default_pool_i
         DataConfig(family_weights={"pump_body": 0.0, **{f: 0.0 for f in FAMILIES}})
 
 
-def test_a_pose_can_be_sampled_at_two_point_counts():
+def test_a_pose_can_be_sampled_at_two_point_counts_and_either_sampling():
     rng = np.random.default_rng(5)
     p = _shape(rng, 200) * 30.0
 
-    def draw(n):
-        return pose_sample(p, p.copy(), DataConfig(), n, np.random.default_rng(1), np.random.default_rng(2))
+    def draw(n, sampling="random"):
+        return pose_sample(p, p.copy(), DataConfig(), n, np.random.default_rng(1), np.random.default_rng(2), sampling)
 
-    (_, _, T_a), (s_b, t_b, T_b) = draw(32), draw(64)
+    (_, _, T_a), (s_b, t_b, T_b), (s_f, t_f, T_f) = draw(32), draw(64), draw(64, "fps")
     # One rotation; the normalised translation follows each subsample's own centroids.
     assert np.allclose(T_a[:3, :3], T_b[:3, :3]) and len(s_b) == len(t_b) == 64
+    assert np.allclose(T_f[:3, :3], T_b[:3, :3]) and len(s_f) == len(t_f) == 64
+    assert len(np.unique(s_f, axis=0)) == 64  # no point drawn twice
+
+
+def test_farthest_point_sampling_is_the_greedy_spread_and_predict_follows_the_trained_sampling(tmp_path):
+    from registration.coarse.model import farthest_point_sample, subsample
+
+    rng = np.random.default_rng(6)
+    p = _shape(rng, 300) * 30.0
+    # The reference: each pick the point farthest from all picks so far.
+    ref = [7]
+    for _ in range(39):
+        ref.append(int(np.argmax(np.min(np.linalg.norm(p[:, None] - p[ref][None], axis=2), axis=1))))
+    assert np.array_equal(farthest_point_sample(p, 40, 7), p[ref])
+
+    def cover(q):  # the farthest any point of the cloud lies from the subsample
+        return np.linalg.norm(p[:, None] - q[None], axis=2).min(axis=1).max()
+
+    assert cover(subsample(p, 40, np.random.default_rng(0), "fps")) < 0.7 * cover(p[rng.choice(300, 40)])
+
+    torch.manual_seed(0)
+    net = EfficientDCP(NetConfig(**TINY))
+    save_coarse_model(tmp_path / "edcp-fps.pt", net, {"n_points": 64, "sampling": "fps"}, half=False)
+    save_coarse_model(tmp_path / "edcp-rnd.pt", net, {"n_points": 64}, half=False)
+    fps, rnd = load_coarse_model(tmp_path / "edcp-fps.pt"), load_coarse_model(tmp_path / "edcp-rnd.pt")
+    a, b = p, se3.apply(se3.make_T(se3.random_rotation_per_axis(rng, 30.0), [5.0, 0, 0]), p)
+    assert np.allclose(fps.predict(a, b), rnd.predict(a, b, sampling="fps"))
+    assert np.allclose(rnd.predict(a, b), fps.predict(a, b, sampling="random"))
+    assert not np.allclose(fps.predict(a, b), rnd.predict(a, b))

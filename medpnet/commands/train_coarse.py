@@ -16,6 +16,7 @@ def train_coarse(
     attention: str = typer.Option("efficient", help="efficient (Efficient DCP) or dot (DCP-v2)."),
     name: str = typer.Option(None, help="Weights file stem (default edcp-v2, or dcpv2-v2 for dot)."),
     n_points: int = typer.Option(384, help="Points per cloud in training."),
+    sampling: str = typer.Option("random", help="random or fps: how the points are drawn; inference follows it."),
     batch_size: int = typer.Option(4, help="Pairs per step."),
     train_pairs: int = typer.Option(1000, min=1, help="Generated base pairs (train split), re-posed every step."),
     val_pairs: int = typer.Option(40, min=1, help="Generated pairs (val split) the best checkpoint is chosen on."),
@@ -41,6 +42,8 @@ def train_coarse(
 
     if attention not in ("efficient", "dot"):
         raise typer.BadParameter(f"--attention must be efficient or dot, got {attention!r}")
+    if sampling not in ("random", "fps"):
+        raise typer.BadParameter(f"--sampling must be random or fps, got {sampling!r}")
     if train_head not in ("dcp", "robust"):
         raise typer.BadParameter(f"--train-head must be dcp or robust, got {train_head!r}")
     weights = {}
@@ -61,6 +64,7 @@ def train_coarse(
         minutes=minutes,
         steps=steps,
         n_points=n_points,
+        sampling=sampling,
         batch_size=batch_size,
         train_pairs=train_pairs,
         val_pairs=val_pairs,

@@ -29,7 +29,9 @@ class CoarseConfig(Config):
     use_network: bool = True
     n_points: int | None = Field(None, ge=16, description="points per cloud for the network; None = its training N")
     network_iterations: int = Field(2, ge=1, description="network passes, each on the re-posed source")
-    sampling: Literal["random", "fps"] = "random"
+    sampling: Literal["random", "fps"] | None = Field(
+        None, description="how the network's points are drawn; None = as the network was trained (its metadata)"
+    )
     head: HeadConfig = Field(default_factory=HeadConfig, description="how the network's pointer becomes a pose")
     torch_threads: int = Field(1, ge=0, description="threads for the network (0 = torch's default); see predict")
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)

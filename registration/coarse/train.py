@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -30,6 +31,7 @@ from registration.coarse.model import (
     normalise_pair,
     normalise_T,
     save_coarse_model,
+    subsample,
 )
 from registration.config import Config
 
@@ -79,6 +81,9 @@ class TrainConfig(Config):
     data: DataConfig = Field(default_factory=DataConfig)
     name: str = Field("edcp-v2", description="weights file stem written to the output folder")
     n_points: int = Field(384, ge=16, description="points per cloud in training")
+    sampling: Literal["random", "fps"] = Field(
+        "random", description="how those points are drawn (training and validation); inference follows it"
+    )
     batch_size: int = Field(4, ge=1)
     steps: int = Field(6000, ge=1, description="optimiser steps (the time budget may stop it earlier)")
     minutes: float = Field(60.0, gt=0, description="wall-clock budget; the lr schedule follows whichever ends first")
@@ -162,6 +167,7 @@ def pose_sample(
     n: int,
     rng: np.random.Generator,
     subsample_rng: np.random.Generator | None = None,
+    sampling: str = "random",
 ):
     """A fresh table-1 training sample from a base pair: (src_n, tgt_n, T_norm) in the unit sphere.
 
@@ -170,8 +176,12 @@ def pose_sample(
     sub = subsample_rng or rng
     s = float(rng.uniform(*data.scale_range))
     c = target.mean(axis=0)
-    src = (aligned[sub.choice(len(aligned), n, replace=len(aligned) < n)] - c) * s + c
-    tgt = (target[sub.choice(len(target), n, replace=len(target) < n)] - c) * s + c
+    if sampling == "random":  # as before `sampling`, draw for draw, so earlier runs' streams are unchanged
+        src = (aligned[sub.choice(len(aligned), n, replace=len(aligned) < n)] - c) * s + c
+        tgt = (target[sub.choice(len(target), n, replace=len(target) < n)] - c) * s + c
+    else:
+        src = (subsample(aligned, n, sub, sampling) - c) * s + c
+        tgt = (subsample(target, n, sub, sampling) - c) * s + c
     R = se3.random_rotation_per_axis(rng, data.max_rotation_deg)
     t = rng.uniform(-data.max_translation_mm, data.max_translation_mm, 3)
     cs = src.mean(axis=0)
@@ -278,7 +288,7 @@ def train(
     train_pool, val_pool = pools
     pool_seconds = time.time() - t_pool
     val_rng = np.random.default_rng([cfg.seed, 7])
-    val = [pose_sample(a, t, cfg.data, cfg.n_points, val_rng) for a, t in val_pool]
+    val = [pose_sample(a, t, cfg.data, cfg.n_points, val_rng, sampling=cfg.sampling) for a, t in val_pool]
 
     net = EfficientDCP(cfg.net)
     init_version = None
@@ -323,7 +333,9 @@ def train(
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, max(step / cfg.steps, state["elapsed"] / budget), step)
         picks = rng.integers(len(train_pool), size=cfg.batch_size)
-        src, tgt, R_gt, t_gt = batch([pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng) for i in picks])
+        src, tgt, R_gt, t_gt = batch(
+            [pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng, sampling=cfg.sampling) for i in picks]
+        )
         R, t, scores = net(src, tgt, cfg.train_head)
         loss, parts = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, cfg.corr_weight, cfg.corr_radius)
         opt.zero_grad()
@@ -354,6 +366,7 @@ def train(
     metadata = {
         "train_config": cfg.model_dump(mode="json"),
         "n_points": cfg.n_points,
+        "sampling": cfg.sampling,
         "centre": cfg.data.centre,
         "data_seed": cfg.seed,
         "init_version": init_version,  # a fine-tune's starting weights (their file may since have been replaced)
