@@ -57,20 +57,25 @@ bench-deps:
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq pcl-tools >/dev/null; \
 	fi
 
-# The shipped weights from nothing, on CPU. Coarse (~3.5 h on 2 cores): Efficient DCP and the DCP-v2 baseline side by
+# The shipped weights from nothing, on CPU. Coarse (~4.6 h on 2 cores): Efficient DCP and the DCP-v2 baseline side by
 # side, one torch thread each, on the same budget: the 60-minute base run (v2: 384 points, DCP's head), the 45-minute
-# fine-tune from it (v3: a new pool, 640 points, through the robust head), then the 90-minute one from that (v4, shipped:
-# a third pool with pump bodies weighted 2.5, lr 2e-4). Each network in its own work dir (checkpoints, pools): resumable,
-# and no two processes write one pool file. Progress: out/train-*.jsonl. The budgets are wall clock, so a faster
-# machine takes more steps. Fusion: `medpnet train fusion` (~11 min).
+# fine-tune from it (v3: a new pool, 640 points, through the robust head), the 90-minute one from that (v4: a third
+# pool with pump bodies weighted 2.5, lr 2e-4), then the 60-minute one from v4 (v6, shipped: farthest-point samples,
+# a fourth pool of 5,000 pairs, the checkpoint chosen on 100; v5 was that pool on random samples, not shipped). Each
+# network in its own work dir (checkpoints, pools): resumable, and no two processes write one pool file. Progress:
+# out/train-*.jsonl. The budgets are wall clock, so a faster machine takes more steps. Fusion: `medpnet train fusion` (~11 min).
 BASE_MINUTES ?= 60
 FT_MINUTES   ?= 45
 FT2_MINUTES  ?= 90
+FT3_MINUTES  ?= 60
 TRAIN_PAIRS  ?= 1000
+FT3_PAIRS    ?= 5000
 WEIGHTS_OUT  ?= registration/weights
 FT_COMMON = --n-points 640 --train-head robust --lr-min 1e-5 --threads 1 --train-pairs $(TRAIN_PAIRS) --quiet
 FT_ARGS  = --seed 1 --lr 3e-4 --minutes $(FT_MINUTES) $(FT_COMMON) --out out/base
-FT2_ARGS = --seed 3 --lr 2e-4 --minutes $(FT2_MINUTES) --family-weight pump_body=2.5 $(FT_COMMON) --out $(WEIGHTS_OUT)
+FT2_ARGS = --seed 3 --lr 2e-4 --minutes $(FT2_MINUTES) --family-weight pump_body=2.5 $(FT_COMMON) --out out/base
+FT3_ARGS = --seed 4 --lr 1e-4 --lr-min 5e-6 --minutes $(FT3_MINUTES) --family-weight pump_body=2.5 --sampling fps \
+  --train-pairs $(FT3_PAIRS) --val-pairs 100 --n-points 640 --train-head robust --threads 1 --quiet --out $(WEIGHTS_OUT)
 
 weights-coarse: setup
 	$(MAKE) -j2 weights-edcp weights-dcpv2
@@ -84,6 +89,8 @@ weights-edcp weights-dcpv2: weights-%: setup
 	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v2.pt --name $*-v3 $(FT_ARGS) \
 	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
 	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v3.pt --name $*-v4 $(FT2_ARGS) \
+	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
+	$(BIN)/medpnet train coarse $(ATTENTION_$*) --init out/base/$*-v4.pt --name $*-v6 $(FT3_ARGS) \
 	  --work-dir out/train-coarse-$* --log-file out/train-$*.jsonl
 
 weights-fusion: setup

@@ -25,7 +25,7 @@ from storage.clouds import atomic_path, content_hash
 
 SHIPPED_DIR = Path(__file__).resolve().parent.parent / "registration" / "weights"
 # Which shipped file stands in for each model name when the registry has no champion.
-SHIPPED_WEIGHTS = {"coarse": "edcp-v4.pt", "fusion": "fusion-mlp.pt"}
+SHIPPED_WEIGHTS = {"coarse": "edcp-v6.pt", "fusion": "fusion-mlp.pt"}
 SHIPPED_VERSION = "shipped"
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")

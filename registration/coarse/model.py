@@ -425,9 +425,9 @@ def _check_cloud(points, name: str) -> np.ndarray:
 
 # ---- weights on disk -----------------------------------------------------------------------------------------
 
-SHIPPED_NAME = "edcp-v4.pt"
+SHIPPED_NAME = "edcp-v6.pt"
 # The DCP-v2 baseline trained on the same budget and recipe (bench coarse's ablation): bumped with SHIPPED_NAME.
-BASELINE_NAME = "dcpv2-v4.pt"
+BASELINE_NAME = "dcpv2-v6.pt"
 
 
 def shipped_weights_path() -> Path:
