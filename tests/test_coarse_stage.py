@@ -328,14 +328,14 @@ def test_a_finalist_is_refined_on_what_the_target_could_see():
 
 
 def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
-    # `bench coarse`'s uniform-SO(3) pair 71 at the scanner's density (a pump body, 200k points a view): the network's
-    # pose verifies best (0.906) but 15.9 deg off, outside the fine stage's basin, and is flagged (a turn about a
-    # near-round axis barely moves the fit). The network run again from the source's quarter turns lands one start
-    # within its 60 deg training range: that pose verifies best, unflagged, and it is the truth. (Until the v4
-    # weights this was pair 19, whose first network guess v4 now gets right.)
+    # `bench coarse`'s uniform-SO(3) pair 19 at the scanner's density (a pump body, 200k points a view): the network's
+    # pose verifies best (0.80, tied with RANSAC's) but 90 deg off, outside the fine stage's basin, and is flagged (a
+    # turn about a near-round axis barely moves the fit). The network run again from the source's quarter turns lands
+    # one start within its 60 deg training range: that pose verifies best, unflagged, and it is the truth. (With the
+    # v4 weights this was pair 71, whose first guess v6 gets right; v6 misses pair 19's first guess as v3 did.)
     from bench.coarse import TEST_SEED
 
-    p = make_pair(TEST_SEED + 10_071, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = make_pair(TEST_SEED + 10_019, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
     off = coarse_align(p.source, p.target, CoarseConfig(rescue_passes=0))
     assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 10.0
     assert off.extra["ambiguous"] and "rescue" not in off.extra["timings"]
