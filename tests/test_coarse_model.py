@@ -295,6 +295,7 @@ def test_the_retraining_task_can_fine_tune_the_champion(tmp_path):
     assert report["fine_tuned_from"] == SHIPPED_VERSION and report["seed"] == 3
     tuned = ModelRegistry(tmp_path / "models").get("coarse", report["version"]).metadata
     assert tuned["init_version"] == shipped.version and tuned["n_points"] == shipped.metadata["n_points"]
+    assert tuned["sampling"] == shipped.metadata.get("sampling", "random")  # v6: fps
     assert tuned["train_config"]["net"] == shipped.net.cfg.model_dump(mode="json")
     assert tuned["train_config"]["train_head"] == HeadConfig().model_dump(mode="json")
     # lr ~0: the challenger is the champion, so both score alike on the same held-out poses.
