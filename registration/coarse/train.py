@@ -176,12 +176,9 @@ def pose_sample(
     sub = subsample_rng or rng
     s = float(rng.uniform(*data.scale_range))
     c = target.mean(axis=0)
-    if sampling == "random":  # as before `sampling`, draw for draw, so earlier runs' streams are unchanged
-        src = (aligned[sub.choice(len(aligned), n, replace=len(aligned) < n)] - c) * s + c
-        tgt = (target[sub.choice(len(target), n, replace=len(target) < n)] - c) * s + c
-    else:
-        src = (subsample(aligned, n, sub, sampling) - c) * s + c
-        tgt = (subsample(target, n, sub, sampling) - c) * s + c
+    # subsample's random draw is the one this made before `sampling` existed, so earlier runs' streams are unchanged.
+    src = (subsample(aligned, n, sub, sampling) - c) * s + c
+    tgt = (subsample(target, n, sub, sampling) - c) * s + c
     R = se3.random_rotation_per_axis(rng, data.max_rotation_deg)
     t = rng.uniform(-data.max_translation_mm, data.max_translation_mm, 3)
     cs = src.mean(axis=0)
