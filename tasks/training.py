@@ -120,7 +120,7 @@ def fit_coarse_task(
             update={
                 "net": champion.net.cfg,
                 "n_points": int(champion.metadata.get("n_points", cfg.n_points)),
-                "sampling": champion.metadata.get("sampling", "random"),
+                "sampling": champion.sampling,
                 "init_weights": str(champion_path),
                 "train_head": cfg.train_head or HeadConfig(),
             }
@@ -135,7 +135,7 @@ def fit_coarse_task(
         def held_out(model) -> list:
             # The same poses for both, each model at the point count and sampling it was trained at (and infers at).
             pose_rng, points_rng = np.random.default_rng([cfg.seed, 99]), np.random.default_rng([cfg.seed, 98])
-            n, how = int(model.metadata.get("n_points", cfg.n_points)), model.metadata.get("sampling", "random")
+            n, how = int(model.metadata.get("n_points", cfg.n_points)), model.sampling
             return [pose_sample(a, t, cfg.data, n, pose_rng, points_rng, how) for a, t in val_pool]
 
         # Scored through the head inference uses, so the promotion follows what the coarse stage will get.

@@ -351,6 +351,11 @@ class CoarseModel:
     def attention(self) -> str:
         return self.net.cfg.attention
 
+    @property
+    def sampling(self) -> str:
+        """How the network's points were drawn in training (weights before v6 record none: random)."""
+        return self.metadata.get("sampling", "random")
+
     def predict(
         self,
         source: np.ndarray,
@@ -381,7 +386,7 @@ class CoarseModel:
         source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
         n = n_points or int(self.metadata.get("n_points", 1024))
         centre = centre or self.metadata.get("centre", "per_cloud")
-        sampling = sampling or self.metadata.get("sampling", "random")
+        sampling = sampling or self.sampling
         rng = np.random.default_rng(seed)
         src, tgt = subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
         T = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
