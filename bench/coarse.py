@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
+from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, machine, now_utc, wilson_interval, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
@@ -138,6 +138,8 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, f
         "pairs": len(pairs),
         "median_rot_err_deg": float(np.median(rot)),
         "within_10deg": float(np.mean(np.array(rot) < 10.0)),
+        # What the count says of the true rate: a 99.5 % target needs ~770 pairs without a miss to be proved.
+        "within_10deg_ci95": wilson_interval(int(np.sum(np.array(rot) < 10.0)), len(rot)),
         # Where the error is: pump bodies turn about their bore with little to tell the turn by.
         "mean_rot_err_deg_by_family": {
             f: float(np.mean([r for r, p in zip(rot, pairs, strict=True) if p.family == f]))
@@ -198,6 +200,7 @@ def _pipeline_on_misses(pairs: list, row: dict, pipeline: tuple) -> dict:
     wrong = [o for o in outcomes if o["rot_err_deg"] >= 10.0]
     return {
         "pipeline_within_10deg": 1.0 - len(wrong) / max(len(pairs), 1),
+        "pipeline_within_10deg_ci95": wilson_interval(len(pairs) - len(wrong), len(pairs)),
         "pipeline_misses": len(wrong),
         "pipeline_unflagged_misses": sum(not (o["review"] or o["error"]) for o in wrong),
         "pipeline_on_coarse_misses": outcomes,
@@ -313,9 +316,16 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
     return rows
 
 
+def _target_reading(ci95: tuple[float, float], target: float) -> str:
+    """ "met", "not met" or "undecided": a rate target read against the 95 % interval of its measured rate."""
+    low, high = ci95
+    return "met" if low >= target else "not met" if high < target else "undecided"
+
+
 def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> dict:
     """Write the table 1 rows, the attention costs and the headline ratios to `out`; return them."""
     _limit_malloc_caching()
+    started = now_utc()
     # One thread: on these shared cores two OpenMP threads spin-wait and were measured 30x slower.
     threads_before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -418,6 +428,11 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
             "coarse_stage_both_sensors", RAW_SO3, "within_10deg"
         ),
         "coarse_stage_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "within_10deg"),
+        "coarse_stage_within_10deg_uniform_so3_ci95": get("coarse_stage", "uniform_so3", "within_10deg_ci95"),
+        "coarse_stage_within_10deg_uniform_so3_scanner_ci95": get("coarse_stage", SCANNER_SO3, "within_10deg_ci95"),
+        # The 99.5 % SO(3) target, read with the count's uncertainty: met when the interval's lower end clears it,
+        # excluded when its upper end falls short, else this many pairs cannot tell.
+        "so3_target_0_995": _target_reading(get("coarse_stage", SCANNER_SO3, "within_10deg_ci95"), 0.995),
         "coarse_stage_prior_within_10deg_uniform_so3_scanner": get("coarse_stage_prior", SCANNER_SO3, "within_10deg"),
         "pipeline_within_10deg_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_within_10deg"),
         "pipeline_unflagged_misses_uniform_so3_scanner": get("coarse_stage", SCANNER_SO3, "pipeline_unflagged_misses"),
@@ -434,6 +449,8 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "quick": quick,
         "seconds": time.time() - t_start,
         "torch_threads": torch.get_num_threads(),
+        "machine": machine(),
+        "started": started,
     }
     torch.set_num_threads(threads_before)
     return write_results(out, result)

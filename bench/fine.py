@@ -11,18 +11,16 @@ Each row is one (method, condition): errors are the mean over the condition's pa
 from __future__ import annotations
 
 import os
-import platform
 import threading
 import time
 from collections.abc import Callable
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import psutil
 
 from bench import peers
-from bench.common import write_results
+from bench.common import machine, now_utc, write_results
 from registration import metrics, se3
 from registration.channels import run_channels
 from registration.icp import multiscale_icp
@@ -193,7 +191,7 @@ def run(
     **_,
 ) -> dict:
     """Run the benchmark (tables 2-3, then the scale curve), write the JSON to `out`, return it."""
-    started = datetime.now(UTC).isoformat(timespec="seconds")
+    started = now_utc()
     load_at_start = list(os.getloadavg())
     advance = progress or (lambda n=1: None)
     pcl = peers.pcl_available()
@@ -271,25 +269,21 @@ def run(
     result = {
         "rows": rows,
         "ratios": ratios,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "load_average_at_start": load_at_start,
-            "load_average_at_end": list(os.getloadavg()),
-            "quick": quick,
-            "pairs_per_condition": len(seeds),
-            "init": "centroid alignment of the two clouds (same for every method)",
-            "parallel_modes_seconds": modes,
-            "pcl_binaries": pcl,
-            "pcl_seconds_include": "process start, PCD read and write (PCL has no in-process Python API here)",
-            "peak_mb_method": "peak RSS above the pre-call RSS, psutil sampled every 5 ms (child RSS for PCL); memory "
+        "machine": machine(
+            load_average_at_start=load_at_start,
+            quick=quick,
+            pairs_per_condition=len(seeds),
+            init="centroid alignment of the two clouds (same for every method)",
+            parallel_modes_seconds=modes,
+            pcl_binaries=pcl,
+            pcl_seconds_include="process start, PCD read and write (PCL has no in-process Python API here)",
+            peak_mb_method="peak RSS above the pre-call RSS, psutil sampled every 5 ms (child RSS for PCL); memory "
             "the allocator already holds from earlier calls is not counted again, so repeated calls read low",
-            "cpu_seconds": cpu_seconds,
-            "wall_seconds_total": time.perf_counter() - t_start,
-            "notes": notes,
-            "errors": errors,
-        },
+            cpu_seconds=cpu_seconds,
+            wall_seconds_total=time.perf_counter() - t_start,
+            notes=notes,
+            errors=errors,
+        ),
         "started": started,
     }
     return write_results(out, result)

@@ -12,7 +12,6 @@ wall - 1; the per-pair cost outside the stages comes from the 1-CPU run, where t
 from __future__ import annotations
 
 import os
-import platform
 import shutil
 import tempfile
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 from prefect import flow, task
 from prefect.cache_policies import NO_CACHE
 
-from bench.common import write_results
+from bench.common import machine, now_utc, write_results
 
 DAY = date(2026, 11, 30)
 
@@ -156,6 +155,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
     try:
         inbox = workdir / "inbox"
         write_inbox_day(inbox, DAY, n_pairs, 2, 7, points)
+        started = now_utc()
         load0 = os.getloadavg()
         plain = _plain_loop(inbox, workdir)
         t0 = time.perf_counter()
@@ -190,12 +190,11 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, points: int | None =
             "median_plain_pair_s": per_pair,
         },
         "targets": {"overhead_max": 0.10, "for_pairs_of_at_least_s": 1.0},
-        "machine": {
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "load_average_before": load0,
-            "load_average_after": load1,
-            "note": "2 cores shared with other engineers' jobs: timings are noisy",
-        },
+        "machine": machine(
+            load_average_before=load0,
+            load_average_after=load1,
+            note="2 cores shared with other engineers' jobs: timings are noisy",
+        ),
+        "started": started,
     }
     return write_results(out, result)

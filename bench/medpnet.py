@@ -13,15 +13,13 @@ run, the fused stage with each channel (GT point RMSE), and the end-to-end time 
 
 from __future__ import annotations
 
-import platform
 import time
-from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
-from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, write_results
+from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, machine, now_utc, write_results
 from registration import metrics, se3
 from registration.fusion import ACCURACY_SETTING, PICKING_REFEREE
 
@@ -326,8 +324,8 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     result = {
         "bench": "medpnet",
         "quick": quick,
-        "created": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": {"cpus": _cpus(), "platform": platform.platform()},
+        "created": now_utc(),
+        "machine": machine(),
         "protocol": {
             "pairs_per_condition": n_pairs,
             "points_per_view": n_points,
@@ -425,9 +423,3 @@ def _end_to_end(config, models, n: int, repeats: int = E2E_REPEATS, peer: bool =
         out["peer_seconds_mean"] = float(np.mean([r["peer_seconds"] for r in rows]))
         out["peer_over_medpnet"] = out["peer_seconds_mean"] / out["seconds_mean"]
     return out
-
-
-def _cpus() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 0)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bench.coarse import _pairs, _pipeline, _pipeline_on_misses, _pipeline_with_prior, _row
+from bench.coarse import _pairs, _pipeline, _pipeline_on_misses, _pipeline_with_prior, _row, _target_reading
+from bench.common import wilson_interval
 from registration import se3
 
 
@@ -42,3 +43,17 @@ def test_a_table_row_breaks_the_rotation_error_down_by_part_family():
     for f, err in by.items():
         errs = [5.0 if i == 1 else 0.0 for i, p in enumerate(pairs) if p.family == f]
         assert abs(err - np.mean(errs)) < 1e-6, (f, err)
+
+
+def test_a_rate_is_read_against_its_interval():
+    pairs = _pairs(3, "per_axis", 2_000, 0, light=True)
+    flip = se3.make_T(se3.rotation_about_axis(np.array([0.0, 0.0, 1.0]), 90.0), np.zeros(3))
+    T_est = [pairs[0].T_target_source, pairs[1].T_target_source, flip @ pairs[2].T_target_source]
+    row = _row("coarse_stage", "uniform_so3", T_est, pairs, [0.1] * 3)
+    low, high = row["within_10deg_ci95"]
+    assert row["within_10deg"] == 2 / 3 and low < 2 / 3 < high
+    assert _target_reading((low, high), 0.995) == "not met"  # one miss in 3 already excludes 99.5 %
+    assert _target_reading(wilson_interval(3, 3), 0.995) == "undecided"  # none in 3 says nothing
+    assert _target_reading((0.9555, 0.9966), 0.995) == "undecided"
+    assert _target_reading((0.929, 0.9866), 0.995) == "not met"
+    assert _target_reading((0.9961, 1.0), 0.995) == "met"
