@@ -1,4 +1,4 @@
-"""`medpnet bench fine|coarse|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
+"""`medpnet bench fine|coarse|so3|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
 
 from __future__ import annotations
 
@@ -45,6 +45,18 @@ def coarse(
 ):
     """Table 1 and the attention cost: Efficient DCP vs DCP-v2, FPFH+RANSAC and FGR."""
     _run("coarse", quick, out, so3_pairs=so3_pairs)
+
+
+@bench_app.command("so3")
+def so3(
+    quick: bool = QUICK,
+    out: Path = OUT,
+    pairs: int = typer.Option(None, "--pairs", help="Uniform-SO(3) pairs (default 640; 4 with --quick)."),
+    first: int = typer.Option(0, "--first", help="First pair of the sequence (bench coarse's 160 are 0-159)."),
+    points: int = typer.Option(None, "--points", help="Points per view (default 200000; 20000 with --quick)."),
+):
+    """The coarse stage without a prior on many uniform-SO(3) pairs: the within-10-deg rate and its 95 % interval."""
+    _run("so3", quick, out, pairs=pairs, first=first, points=points)
 
 
 @bench_app.command("medpnet")

@@ -1,0 +1,91 @@
+"""`medpnet bench so3`: how often the coarse stage lands in the fine stage's basin (rotation error < 10 deg) for any
+rotation, without a robot-pose prior, on enough pairs to read issue 5's 99.5 % target.
+
+`bench coarse` runs 160 uniform-SO(3) pairs a density; a miss there is 0.6 %, and 160 pairs without one bound the
+rate only to >= 97.7 % (95 % Wilson interval), so they cannot show 99.5 %. This bench runs the coarse stage alone on
+the same test-split pairs at the scanner's density (pair k is `bench coarse`'s `uniform_so3_scanner` pair k, so the
+first 160 are its pairs), as many as asked, generated and dropped in chunks so that memory stays flat, and reports the
+rate with its interval, and every miss scored the way `bench coarse` scores them (flagged, the truth's fitness).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from bench.coarse import SCANNER_SO3, _failure_analysis, _pairs, _target_reading, _timed
+from bench.common import machine, now_utc, wilson_interval, write_results
+from registration import metrics
+from registration.coarse import CoarseConfig, coarse_align
+from registration.coarse.model import load_coarse_model
+
+# bench coarse's uniform-SO(3) pairs start at this offset in the test split.
+SO3_OFFSET = 10_000
+CHUNK = 40  # light 200k-point pairs are ~10 MB each: 40 at a time keep the run under 1 GB
+
+
+def run(
+    quick: bool,
+    out: Path,
+    progress=None,
+    pairs: int | None = None,
+    first: int = 0,
+    points: int | None = None,
+    target: float = 0.995,
+) -> dict:
+    """Run the coarse stage on pairs first .. first+pairs-1 of the uniform-SO(3) test sequence; write `out`."""
+    started, t_start = now_utc(), time.time()
+    n = pairs or (4 if quick else 640)
+    points = points or (20_000 if quick else 200_000)
+    model = load_coarse_model()
+    per_pair, misses = [], []
+    for start in range(first, first + n, CHUNK):
+        chunk = _pairs(min(CHUNK, first + n - start), "uniform", points, SO3_OFFSET + start, light=True)
+        Ts, errs, flags = [], [], []
+        for k, pair in enumerate(chunk):
+            res, seconds = _timed(lambda p=pair: coarse_align(p.source, p.target, CoarseConfig(), model=model))
+            err = metrics.rotation_error_deg(res.T_target_source, pair.T_target_source)
+            flag = res.extra.get("ambiguous")
+            Ts.append(res.T_target_source)
+            errs.append(err)
+            flags.append(flag)
+            per_pair.append({"pair": start + k, "family": pair.family, "rot_err_deg": float(err),
+                             "flagged": bool(flag), "seconds": seconds})  # fmt: skip
+            if progress:
+                progress(1)
+        for miss in _failure_analysis(errs, chunk, Ts, flags)["failures_detail"]:
+            misses.append({**miss, "pair": start + miss["pair"]})
+        del chunk
+    within = sum(p["rot_err_deg"] < 10.0 for p in per_pair)
+    ci95 = wilson_interval(within, len(per_pair))
+    result = {
+        "bench": "so3",
+        "condition": SCANNER_SO3 if points == 200_000 else f"uniform_so3_{points}",
+        "protocol": {
+            "pairs": len(per_pair),
+            "first_pair": first,
+            "points_per_view": points,
+            "rotation": "uniform SO(3)",
+            "prior": None,
+            "test_split_offset": SO3_OFFSET,
+        },
+        "ratios": {
+            "within_10deg": within / max(len(per_pair), 1),
+            "within_10deg_ci95": ci95,
+            "misses": len(per_pair) - within,
+            "misses_flagged": sum(m["flagged"] for m in misses),
+            "misses_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
+            "flagged_ambiguous": sum(p["flagged"] for p in per_pair) / max(len(per_pair), 1),
+            "target": target,
+            "target_reading": _target_reading(ci95, target),
+            "seconds_mean": sum(p["seconds"] for p in per_pair) / max(len(per_pair), 1),
+        },
+        "misses": misses,
+        "per_pair": per_pair,
+        "quick": quick,
+        "seconds": time.time() - t_start,
+        "model": model.version,
+        "machine": machine(),
+        "started": started,
+    }
+    return write_results(out, result)
