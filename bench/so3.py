@@ -5,7 +5,8 @@ rotation, without a robot-pose prior, on enough pairs to read issue 5's 99.5 % t
 rate only to >= 97.7 % (95 % Wilson interval), so they cannot show 99.5 %. This bench runs the coarse stage alone on
 the same test-split pairs at the scanner's density (pair k is `bench coarse`'s `uniform_so3_scanner` pair k, so the
 first 160 are its pairs), as many as asked, generated and dropped in chunks so that memory stays flat, and reports the
-rate with its interval, and every miss scored the way `bench coarse` scores them (flagged, the truth's fitness).
+rate with its interval, and every miss scored the way `bench coarse` scores them (flagged, the truth's fitness) and
+registered end to end (whether the whole pipeline mends it, marks it for review, or returns it unmarked).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from bench.coarse import SCANNER_SO3, _failure_analysis, _pairs, _target_reading, _timed
+from bench.coarse import SCANNER_SO3, _failure_analysis, _pairs, _pipeline, _pipeline_on_misses, _target_reading, _timed
 from bench.common import machine, now_utc, wilson_interval, write_results
 from registration import metrics
 from registration.coarse import CoarseConfig, coarse_align
@@ -56,6 +57,14 @@ def run(
         for miss in _failure_analysis(errs, chunk, Ts, flags)["failures_detail"]:
             misses.append({**miss, "pair": start + miss["pair"]})
         del chunk
+    # What a user gets for each miss: the whole pipeline (fine stage, fusion, the final visibility review) on it,
+    # the pair generated again on its own.
+    pipeline, outcomes = _pipeline(), []
+    for miss in misses:
+        pair = _pairs(1, "uniform", points, SO3_OFFSET + miss["pair"], light=True)
+        (o,) = _pipeline_on_misses(pair, {"failures_detail": [{"pair": 0}]}, pipeline)["pipeline_on_coarse_misses"]
+        outcomes.append({**o, "pair": miss["pair"]})
+    wrong = [o for o in outcomes if o["rot_err_deg"] >= 10.0]
     within = sum(p["rot_err_deg"] < 10.0 for p in per_pair)
     ci95 = wilson_interval(within, len(per_pair))
     result = {
@@ -79,8 +88,12 @@ def run(
             "target": target,
             "target_reading": _target_reading(ci95, target),
             "seconds_mean": sum(p["seconds"] for p in per_pair) / max(len(per_pair), 1),
+            "pipeline_within_10deg": 1.0 - len(wrong) / max(len(per_pair), 1),
+            "pipeline_misses": len(wrong),
+            "pipeline_unflagged_misses": sum(not (o["review"] or o["error"]) for o in wrong),
         },
         "misses": misses,
+        "pipeline_on_coarse_misses": outcomes,
         "per_pair": per_pair,
         "quick": quick,
         "seconds": time.time() - t_start,

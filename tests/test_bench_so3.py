@@ -31,3 +31,16 @@ def test_the_run_counts_each_pair_once_across_chunks_and_reads_the_rate(tmp_path
     assert low <= r["within_10deg"] <= high
     assert r["target_reading"] == ("not met" if r["misses"] else "undecided")  # 3 pairs cannot prove 99.5 %
     assert back["machine"]["cpus"] >= 1 and back["started"] and result["model"] == back["model"]
+
+
+def test_a_miss_is_scored_and_registered_end_to_end(tmp_path):
+    # Pair 87, a pump body whose quarter turn about the bore fits as well as the truth (README, bench so3): the
+    # coarse stage misses it at 4k points too; the miss is listed under its own index, scored, and the whole
+    # pipeline marks it for review rather than archiving it unmarked.
+    result = so3.run(quick=True, out=tmp_path / "so3.json", pairs=1, first=87, points=4_000)
+    (miss,) = result["misses"]
+    assert miss["pair"] == 87 and miss["family"] == "pump_body" and miss["rot_err_deg"] >= 10.0
+    assert miss["truth_dense_fitness"] <= miss["dense_fitness"] + 0.01  # the truth fits no better
+    (o,) = result["pipeline_on_coarse_misses"]
+    assert o["pair"] == 87 and o["review"] and o["error"] is None
+    assert result["ratios"]["pipeline_misses"] == 1 and result["ratios"]["pipeline_unflagged_misses"] == 0
