@@ -59,7 +59,7 @@ def run(
         del chunk
     # What a user gets for each miss: the whole pipeline (fine stage, fusion, the final visibility review) on it,
     # the pair generated again on its own.
-    pipeline, outcomes = _pipeline(), []
+    pipeline, outcomes = (_pipeline() if misses else None), []
     for miss in misses:
         pair = _pairs(1, "uniform", points, SO3_OFFSET + miss["pair"], light=True)
         (o,) = _pipeline_on_misses(pair, {"failures_detail": [{"pair": 0}]}, pipeline)["pipeline_on_coarse_misses"]
