@@ -180,6 +180,7 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
 
 SCANNER_SO3 = "uniform_so3_scanner"
+SO3_OFFSET = 10_000  # where the uniform-SO(3) pairs start in the test split (table 1's start at 0)
 RAW_SO3 = "uniform_so3_raw_source"
 
 
@@ -350,7 +351,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     )
     rows += table_rows(
         "uniform_so3",
-        _pairs(n_so3, "uniform", points, 10_000),
+        _pairs(n_so3, "uniform", points, SO3_OFFSET),
         models,
         ["efficient_dcp", "coarse_stage", "coarse_stage_prior"],
         n_so3,
@@ -360,7 +361,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     # centroid): as a scan comes off the scanner, so its sensor can be asked too (`source_is_scan`).
     rows += table_rows(
         RAW_SO3,
-        _pairs(n_so3, "uniform", points, 10_000, pivot="sensor"),
+        _pairs(n_so3, "uniform", points, SO3_OFFSET, pivot="sensor"),
         models,
         ["coarse_stage", "coarse_stage_both_sensors"],
         n_so3,
@@ -371,7 +372,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     # raw points, so density changes what the stage can tell apart. Its misses then go through the whole pipeline:
     # whether the fine stage mends them, flags them for review, or returns a wrong pose unflagged.
     n_dense, dense_points = (2, 20_000) if quick else (n_so3, 200_000)
-    dense_pairs = _pairs(n_dense, "uniform", dense_points, 10_000, light=True)
+    dense_pairs = _pairs(n_dense, "uniform", dense_points, SO3_OFFSET, light=True)
     dense_rows = table_rows(SCANNER_SO3, dense_pairs, models, ["coarse_stage", "coarse_stage_prior"], n_dense, progress)
     pipeline = _pipeline()
     dense_rows[0].update(_pipeline_on_misses(dense_pairs, dense_rows[0], pipeline))

@@ -14,14 +14,21 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from bench.coarse import SCANNER_SO3, _failure_analysis, _pairs, _pipeline, _pipeline_on_misses, _target_reading, _timed
+from bench.coarse import (
+    SCANNER_SO3,
+    SO3_OFFSET,
+    _failure_analysis,
+    _pairs,
+    _pipeline,
+    _pipeline_on_misses,
+    _target_reading,
+    _timed,
+)
 from bench.common import machine, now_utc, wilson_interval, write_results
 from registration import metrics
 from registration.coarse import CoarseConfig, coarse_align
 from registration.coarse.model import load_coarse_model
 
-# bench coarse's uniform-SO(3) pairs start at this offset in the test split.
-SO3_OFFSET = 10_000
 CHUNK = 40  # light 200k-point pairs are ~10 MB each: 40 at a time keep the run under 1 GB
 
 
@@ -39,7 +46,7 @@ def run(
     n = pairs or (4 if quick else 640)
     points = points or (20_000 if quick else 200_000)
     model = load_coarse_model()
-    per_pair, misses = [], []
+    per_pair, misses, truth_no_better = [], [], 0
     for start in range(first, first + n, CHUNK):
         chunk = _pairs(min(CHUNK, first + n - start), "uniform", points, SO3_OFFSET + start, light=True)
         Ts, errs, flags = [], [], []
@@ -54,17 +61,18 @@ def run(
                              "flagged": bool(flag), "seconds": seconds})  # fmt: skip
             if progress:
                 progress(1)
-        for miss in _failure_analysis(errs, chunk, Ts, flags)["failures_detail"]:
-            misses.append({**miss, "pair": start + miss["pair"]})
+        analysis = _failure_analysis(errs, chunk, Ts, flags)
+        misses += [{**m, "pair": start + m["pair"]} for m in analysis["failures_detail"]]
+        truth_no_better += analysis["failures_truth_fits_no_better"]
         del chunk
     # What a user gets for each miss: the whole pipeline (fine stage, fusion, the final visibility review) on it,
-    # the pair generated again on its own.
-    pipeline, outcomes = (_pipeline() if misses else None), []
-    for miss in misses:
-        pair = _pairs(1, "uniform", points, SO3_OFFSET + miss["pair"], light=True)
-        (o,) = _pipeline_on_misses(pair, {"failures_detail": [{"pair": 0}]}, pipeline)["pipeline_on_coarse_misses"]
-        outcomes.append({**o, "pair": miss["pair"]})
-    wrong = [o for o in outcomes if o["rot_err_deg"] >= 10.0]
+    # the missed pairs generated again (a dozen, not the whole run).
+    miss_pairs = [_pairs(1, "uniform", points, SO3_OFFSET + m["pair"], light=True)[0] for m in misses]
+    ends = {"pipeline_on_coarse_misses": [], "pipeline_misses": 0, "pipeline_unflagged_misses": 0}
+    if misses:
+        listed = {"failures_detail": [{"pair": i} for i in range(len(misses))]}
+        ends = _pipeline_on_misses(miss_pairs, listed, _pipeline())
+    outcomes = [{**o, "pair": m["pair"]} for o, m in zip(ends["pipeline_on_coarse_misses"], misses, strict=True)]
     within = sum(p["rot_err_deg"] < 10.0 for p in per_pair)
     ci95 = wilson_interval(within, len(per_pair))
     result = {
@@ -83,14 +91,14 @@ def run(
             "within_10deg_ci95": ci95,
             "misses": len(per_pair) - within,
             "misses_flagged": sum(m["flagged"] for m in misses),
-            "misses_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
+            "misses_truth_fits_no_better": truth_no_better,
             "flagged_ambiguous": sum(p["flagged"] for p in per_pair) / max(len(per_pair), 1),
             "target": target,
             "target_reading": _target_reading(ci95, target),
             "seconds_mean": sum(p["seconds"] for p in per_pair) / max(len(per_pair), 1),
-            "pipeline_within_10deg": 1.0 - len(wrong) / max(len(per_pair), 1),
-            "pipeline_misses": len(wrong),
-            "pipeline_unflagged_misses": sum(not (o["review"] or o["error"]) for o in wrong),
+            "pipeline_within_10deg": 1.0 - ends["pipeline_misses"] / max(len(per_pair), 1),
+            "pipeline_misses": ends["pipeline_misses"],
+            "pipeline_unflagged_misses": ends["pipeline_unflagged_misses"],
         },
         "misses": misses,
         "pipeline_on_coarse_misses": outcomes,
