@@ -184,6 +184,11 @@ SO3_OFFSET = 10_000  # where the uniform-SO(3) pairs start in the test split (ta
 RAW_SO3 = "uniform_so3_raw_source"
 
 
+def so3_pair(k: int, points: int = 200_000, light: bool = False):
+    """The uniform-SO(3) test sequence's pair k (`uniform_so3_scanner`'s at 200k points, `bench so3`'s)."""
+    return _pairs(1, "uniform", points, SO3_OFFSET + k, light=light)[0]
+
+
 def _pipeline_on_misses(pairs: list, row: dict, pipeline: tuple) -> dict:
     """The whole pipeline (coarse, ICP || NDT, fusion, the final visibility review) on the coarse stage's misses:
     what a user gets for them. A pair the stage landed within 10 deg the fine stage takes to the truth (the

@@ -23,6 +23,7 @@ from bench.coarse import (
     _pipeline_on_misses,
     _target_reading,
     _timed,
+    so3_pair,
 )
 from bench.common import machine, now_utc, wilson_interval, write_results
 from registration import metrics
@@ -58,7 +59,8 @@ def run(
             errs.append(err)
             flags.append(flag)
             per_pair.append({"pair": start + k, "family": pair.family, "rot_err_deg": float(err),
-                             "flagged": bool(flag), "seconds": seconds})  # fmt: skip
+                             "flagged": bool(flag), "visibility_violation": res.extra.get("visibility_violation"),
+                             "seconds": seconds})  # fmt: skip
             if progress:
                 progress(1)
         analysis = _failure_analysis(errs, chunk, Ts, flags)
@@ -67,7 +69,7 @@ def run(
         del chunk
     # What a user gets for each miss: the whole pipeline (fine stage, fusion, the final visibility review) on it,
     # the missed pairs generated again (a dozen, not the whole run).
-    miss_pairs = [_pairs(1, "uniform", points, SO3_OFFSET + m["pair"], light=True)[0] for m in misses]
+    miss_pairs = [so3_pair(m["pair"], points, light=True) for m in misses]
     ends = {"pipeline_on_coarse_misses": [], "pipeline_misses": 0, "pipeline_unflagged_misses": 0}
     if misses:
         listed = {"failures_detail": [{"pair": i} for i in range(len(misses))]}

@@ -243,9 +243,9 @@ def test_a_robot_pose_prior_is_verified_in_place_where_the_wide_first_level_turn
     # pose 2 deg off: the verification's point-to-point first level with a 10-voxel gate pulls it about the bore to
     # 18 deg; point-to-plane within 2 voxels at both levels keeps it where the robot put it. (On a 6k-point pump
     # body it went the other way round: the default runs both and keeps the better fit unless it turned much more.)
-    from bench.coarse import TEST_SEED, robot_prior
+    from bench.coarse import robot_prior, so3_pair
 
-    p = make_pair(TEST_SEED + 10_043, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(43)
     prior = robot_prior(p, 43)
     cfg = CoarseConfig(use_network=False, use_fallback="never", include_identity=False, include_centroid=False,
                        symmetry_flips=False)  # fmt: skip
@@ -265,9 +265,9 @@ def test_a_stalled_pose_is_refined_at_a_point_spacing_before_it_is_ranked():
     # hypothesis verifies to one pose 5 deg off whose short ICP stalled (dense fitness 0.52 against 0.70 at the fine
     # voxel), and its 180 deg flip pairs more raw points (0.75). Taken on at 1.5 point spacings the stalled pose
     # converges (dense 0.88) and wins unflagged; the flip puts source points in the target's free space.
-    from bench.coarse import TEST_SEED
+    from bench.coarse import so3_pair
 
-    p = make_pair(TEST_SEED + 10_045, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(45)
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert r.extra["timings"]["stalled_refines"] >= 1
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0
@@ -293,10 +293,10 @@ def test_the_finalists_are_rescored_in_place():
     # re-score's wide point-to-point first level (a 5-voxel gate) then walked it a further 130 mm, to dense fitness
     # 0.34, and the 180 deg flip (0.74) won unflagged in a run where RANSAC's pose was the flip (its thread timing
     # decides); refined in place (point-to-plane within 2 fine voxels) the truth's finalist keeps 0.63.
-    from bench.coarse import TEST_SEED
+    from bench.coarse import so3_pair
     from registration.coarse.stage import fine_score
 
-    p = make_pair(TEST_SEED + 10_105, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(105)
     # Without the seen refinement (next test), which takes both to the truth's 0.87.
     in_place, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(seen_refine=False))
     walked, _ = fine_score(p.source, p.target, p.T_target_source,
@@ -311,15 +311,15 @@ def test_a_finalist_is_refined_on_what_the_target_could_see():
     # pull, and the fine re-score stays there. Refined pairing only what the target's range image could have
     # returned, it ends at the truth's dense fitness. On the manifold the truth's slid finalist lost to its 180 deg
     # flip (0.82); refined, it wins (0.886).
-    from bench.coarse import TEST_SEED
+    from bench.coarse import so3_pair
     from registration.coarse.stage import fine_score
 
-    p = make_pair(TEST_SEED + 10_095, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(95)
     slid, _ = fine_score(p.source, p.target, p.T_target_source, CoarseConfig(seen_refine=False))
     seen, _ = fine_score(p.source, p.target, p.T_target_source)
     assert slid < 0.65 and seen > 0.84, (slid, seen)
 
-    p = make_pair(TEST_SEED + 10_039, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(39)
     r = coarse_align(p.source, p.target, CoarseConfig())
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0
     assert r.extra["timings"]["seen_refines_kept"] >= 1
@@ -333,9 +333,9 @@ def test_an_ambiguous_pick_is_rescued_by_the_network_from_quarter_turn_starts():
     # turn about a near-round axis barely moves the fit). The network run again from the source's quarter turns lands
     # one start within its 60 deg training range: that pose verifies best, unflagged, and it is the truth. (With the
     # v4 weights this was pair 71, whose first guess v6 gets right; v6 misses pair 19's first guess as v3 did.)
-    from bench.coarse import TEST_SEED
+    from bench.coarse import so3_pair
 
-    p = make_pair(TEST_SEED + 10_019, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(19)
     off = coarse_align(p.source, p.target, CoarseConfig(rescue_passes=0))
     assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 10.0
     assert off.extra["ambiguous"] and "rescue" not in off.extra["timings"]
@@ -351,9 +351,9 @@ def test_a_pick_still_ruled_out_after_the_rescue_is_decided_again_on_poses_verif
     # three quarter-turn starts lands within 8 deg of the truth, but the wide verifier slides those poses (and the
     # exact truth) to 18 deg at fitness 0.49, and in place the truth verifies 0.69 against the finalists' 0.87, below
     # the finalist margin. Verified again in place and re-scored within `ruled_out_margin`, the truth wins.
-    from bench.coarse import TEST_SEED
+    from bench.coarse import so3_pair
 
-    p = make_pair(TEST_SEED + 10_043, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    p = so3_pair(43)
     off = coarse_align(p.source, p.target, CoarseConfig(ruled_out_margin=0))
     assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 90.0
     assert off.extra["visibility_violation"] > LIMIT and off.extra["ambiguous"]
@@ -382,6 +382,36 @@ def test_a_raw_source_is_also_tested_against_its_own_sensor():
     assert max(pose_violations(prepared, p.T_target_source, both)) <= LIMIT
     r = coarse_align(p.source, p.target, CoarseConfig(visibility=both))
     assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+
+
+def test_a_lone_pose_the_target_sensor_rules_out_is_rescued():
+    # `bench so3`'s pair 402, a flat cover: the leader (a principal-frame pose flipped 180 deg) was the only pose past
+    # the dense screen, so nothing was re-scored and the sensor was never asked, and the flip came back unmarked (the
+    # fine stage slid it under the final review's limit). Asked now, it puts 0.9 % of the source in the target's free
+    # space: ruled out, it starts the rescues, which find the truth.
+    from bench.coarse import so3_pair
+
+    p = so3_pair(402)
+    off = coarse_align(p.source, p.target, CoarseConfig(rescue_passes=0, ruled_out_margin=0))
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 170.0
+    assert off.extra["visibility_violation"] > LIMIT
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert r.extra["visibility_violation"] <= LIMIT
+
+
+def test_the_leaders_flip_is_screened_densely_even_where_it_verifies_far_below_the_leader():
+    # `bench so3`'s pair 409, a gearbox housing: the truth, the leader's minor-axis flip, verified 0.80 against the
+    # leader's 0.98 (its 180 deg flip), below the finalist margin, so it was never re-scored and the flip came back
+    # unmarked. In the dense screen it is level (0.864 against 0.869) and fits tighter: it wins, marked ambiguous.
+    from bench.coarse import so3_pair
+
+    p = so3_pair(409)
+    off = coarse_align(p.source, p.target, CoarseConfig(screen_symmetric=False))
+    assert metrics.rotation_error_deg(off.T_target_source, p.T_target_source) > 170.0 and not off.extra["ambiguous"]
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert r.extra["ambiguous"] and "180 deg" in r.extra["ambiguous"]
 
 
 def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():

@@ -194,12 +194,12 @@ def test_a_channel_that_turns_away_from_a_kept_prior_is_left_out_and_icp_starts_
     # verified voxel (the default) ICP holds the truth; with its wide first level instead (0.04 of the diagonal,
     # point-to-point, the start for an unverified pose) it turns the part 61 deg about its bore, where the fusion's
     # residual cannot tell that pose from the truth. A channel that far from a kept prior takes no part.
-    from bench.coarse import TEST_SEED, robot_prior
+    from bench.coarse import robot_prior, so3_pair
     from registration.icp import align_prepared
     from registration.pipeline import coarse_stage, fine_start
     from registration.preprocess import prepare
 
-    pair = make_pair(TEST_SEED + 10_087, n_points=200_000, noise_mm=0.1, rotation="uniform", scale_range=(0.95, 1.05))
+    pair = so3_pair(87)
     prior = robot_prior(pair, 87)
     res = register(pair.source, pair.target, config, models, prior_T_target_source=prior)
     assert res.stages["coarse"].extra["chosen"] == "prior" and res.error is None

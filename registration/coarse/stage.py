@@ -127,6 +127,12 @@ class CoarseConfig(Config):
         0.5, gt=0, description="a point further behind the target's range image than this (voxels) is unseen"
     )
     seen_iterations: int = Field(30, ge=1, description="the seen refinement's iterations per fine voxel level")
+    # At the verification voxel a symmetric pose can verify far below the leader and still be the truth: a
+    # uniform-SO(3) gearbox housing's truth, the leader's flip, verified 0.80 against the leader's 0.98 (more overlap
+    # where coarse voxels blur the bosses), then 0.864 against 0.869 in the dense screen, and lower in residual.
+    screen_symmetric: bool = Field(
+        True, description="the leader's flips and turns reach the dense screen whatever their verified fitness"
+    )
     dense_screen_margin: float = Field(
         0.1, ge=0, description="finalists this far below the best dense fitness at their verified poses are dropped"
     )
@@ -431,7 +437,10 @@ def _decide(
     time over more hypotheses) keeps its scores.
     """
     top = max(h["fitness"] for h in hypotheses)
-    finalists = [h for h in hypotheses if h["fitness"] >= top - config.finalist_margin]
+    finalists = [
+        h for h in hypotheses
+        if h["fitness"] >= top - config.finalist_margin or (config.screen_symmetric and h.get("symmetric_to"))
+    ]  # fmt: skip
     fine_voxel = voxel / config.fine_factor
     # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
     # when all finalists are one pose there is nothing to decide (0.13-0.16 s of the 200k-point budget saved).
@@ -528,6 +537,15 @@ def _decide(
                 "rmse_mm": best["fine_rmse_mm"], "T_target_source": best["fine_T_target_source"]}  # fmt: skip
     else:
         best, unconverged = _leader(hypotheses), False  # the screen never drops the leader's pose
+        if target_is_scan and "visibility_violation" not in best:
+            # A lone pose is tested too (2 ms: the pipeline's final review builds the same range image), so that a
+            # ruled-out one starts the rescues: a uniform-SO(3) cover's flip, the only pose past the screen, put 0.9 %
+            # of the source in free space; rescued, the truth won. On 640 such pairs 15 poses within 1.4 deg were
+            # ruled out here too (most slid 3-24 mm, which the fine stage mends; a manifold 0.2 mm off at 2.2 %): their
+            # rescues cost 2-6 s a pair and changed none of them.
+            t = time.perf_counter()
+            best["visibility_violation"] = pose_violation(p, se3.from_list(best["T_target_source"]), config.visibility)
+            timings["visibility"] = timings.get("visibility", 0.0) + time.perf_counter() - t
     ambiguous = None
     if best["name"] != "prior" and unconverged:
         ambiguous = (
@@ -697,9 +715,9 @@ def coarse_align(
         lead = _leader(hypotheses)
         T_lead = se3.from_list(lead["T_target_source"])
         for axis_name, F in _principal_flips(target):
-            add(f"{lead['name']}+flip_{axis_name}", F @ T_lead)
+            add(f"{lead['name']}+flip_{axis_name}", F @ T_lead, symmetric_to=lead["name"])
         for turn_name, F in _round_axis_turns(target, config.round_axis_ratio, config.round_axis_turns_deg):
-            add(f"{lead['name']}+{turn_name}", F @ T_lead)
+            add(f"{lead['name']}+{turn_name}", F @ T_lead, symmetric_to=lead["name"])
     best, ambiguous = _decide(p, hypotheses, config, verify.voxel, target_is_scan, timings)
     if (
         config.rescue_passes
