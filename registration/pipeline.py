@@ -30,7 +30,7 @@ from registration.icp import ICPConfig
 from registration.ndt import NDTConfig
 from registration.preprocess import Prepared, as_points, knn_index, nearest, prepare
 from registration.results import RegistrationResult, StageResult
-from registration.visibility import VisibilityConfig, pose_violations, scan_view
+from registration.visibility import VisibilityConfig, pose_violations, prefetch_scan_view
 
 
 class PipelineConfig(Config):
@@ -338,6 +338,10 @@ def register(
     # One preparation (stray removal, scale, voxel levels with normals) serves the coarse verification and
     # both fine channels.
     prepared = prepare(source, target, None)
+    if config.parallel and target_is_scan:
+        # The target's range image (~0.17 s at 200k points) on the channel threads while the network runs on one
+        # core: the coarse stage tests its poses against it, the final review the fused pose.
+        prefetch_scan_view(prepared, config.coarse.visibility, channel_pool())
     coarse = coarse_stage(source, target, config, models, prior_T_target_source, prepared, target_is_scan)
     surface, normals_future = None, None
     # The voxel the coarse stage verified its pose at travels with it (ICPConfig.verified_start_voxels may use it).
@@ -347,8 +351,6 @@ def register(
         # Queued behind the channels: the fusion's residual surface (a kNN index over the whole target, 0.02 s
         # at 200k points) is built on the thread NDT frees, while ICP still runs.
         surface_future = channel_pool().submit(residual_surface, target, config.fusion)
-        # And the target's range image for the final pose's visibility test (cached on the pair, ~0.1 s).
-        view_future = channel_pool().submit(scan_view, prepared, config.coarse.visibility) if target_is_scan else None
         # Then, on a noisy dense scan, the whole target's normals for the polish or the referee (~0.27 s at 200k
         # points, one core) while ICP may still run; the fusion waits for them only where it uses them.
         if config.prefetch_polish_normals:
@@ -357,8 +359,6 @@ def register(
             )
         icp, ndt = collect_channels(futures, coarse.T_target_source)
         surface = surface_future.result()
-        if view_future is not None:
-            view_future.result()
     else:
         icp, ndt = run_channels(
             source, target, coarse.T_target_source, icp_config=icp_config, ndt_config=config.ndt,

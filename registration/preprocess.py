@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -251,10 +252,19 @@ class Prepared:
         return dataclasses.replace(self, _levels={}, _clouds={})
 
     def cached_clouds(self, key: tuple, make: Callable) -> tuple:
-        """make() once per key: level clouds depend on the pair and the level, never on the initial guess."""
+        """make() once per key: level clouds depend on the pair and the level, never on the initial guess. A key
+        `prefetch` started is waited for, not made again."""
         if key not in self._clouds:
             self._clouds[key] = make()
-        return self._clouds[key]
+        value = self._clouds[key]
+        if isinstance(value, Future):
+            value = self._clouds[key] = value.result()
+        return value
+
+    def prefetch(self, key: tuple, make: Callable, executor: Executor) -> None:
+        """Start make() for key on executor (a thread pool: the cache is this process's), unless it is cached."""
+        if key not in self._clouds:
+            self._clouds[key] = executor.submit(make)
 
     def source_sample(self, n: int) -> np.ndarray:
         """A fixed random subset of the source (n points), drawn once per pair: every pose scored on it (the coarse

@@ -17,6 +17,8 @@ the source's range image, and the larger of the two fractions rules.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from concurrent.futures import Executor
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,25 +198,39 @@ class RangeImage:
         )
 
 
+def _scan_view_makers(p: Prepared, config: VisibilityConfig) -> dict[tuple, Callable]:
+    """The cache keys of `scan_view` and what makes each."""
+    n = config.sample_points
+    # Normals from the sample itself, over about 3 of its point spacings (it is sparser than the scan).
+    radius = 3.0 * subset_spacing_mm(p.spacing_mm, len(p.source), min(n, len(p.source)))
+    return {
+        # From the whole scan: the returns the stray filter dropped are mostly grazing surfaces, sparse but real, and
+        # without them their pixels read as free space (a right pose put 0.12 % of its points there). A true stray
+        # only makes its pixel nearer or occupied, which can hide a violation but never invent one.
+        ("range_image", config.pixel_spacings): lambda: RangeImage.for_scan(
+            np.vstack([p.target, p.target_strays]), p.spacing_mm, config.pixel_spacings
+        ),
+        ("source_sample_normals", n): lambda: estimate_normals(p.source_sample(n), radius, 20),
+    }
+
+
 def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.ndarray, np.ndarray] | None:
     """(the target's range image, the tested source sample, its normals), cached on the prepared pair; None when the
     target cannot be a raw scan in its sensor frame."""
-    pixel = config.pixel_spacings
-    # From the whole scan: the returns the stray filter dropped are mostly grazing surfaces, sparse but real, and
-    # without them their pixels read as free space (a right pose put 0.12 % of its points there). A true stray
-    # only makes its pixel nearer or occupied, which can hide a violation but never invent one.
-    image = p.cached_clouds(
-        ("range_image", pixel),
-        lambda: RangeImage.for_scan(np.vstack([p.target, p.target_strays]), p.spacing_mm, pixel),
-    )
+    (image_key, make_image), (normals_key, make_normals) = _scan_view_makers(p, config).items()
+    image = p.cached_clouds(image_key, make_image)
     if image is None:
         return None
-    n = config.sample_points
-    sample = p.source_sample(n)  # the coarse stage's dense fitness scores the same points
-    # Normals from the sample itself, over about 3 of its point spacings (it is sparser than the scan).
-    radius = 3.0 * subset_spacing_mm(p.spacing_mm, len(p.source), len(sample))
-    normals = p.cached_clouds(("source_sample_normals", n), lambda: estimate_normals(sample, radius, 20))
-    return image, sample, normals
+    sample = p.source_sample(config.sample_points)  # the coarse stage's dense fitness scores the same points
+    return image, sample, p.cached_clouds(normals_key, make_normals)
+
+
+def prefetch_scan_view(p: Prepared, config: VisibilityConfig, executor: Executor) -> None:
+    """Build what `scan_view` reads on executor's threads, so that the first test waits for it (or finds it done)
+    instead of building it on the caller's."""
+    if config.enabled:
+        for key, make in _scan_view_makers(p, config).items():
+            p.prefetch(key, make, executor)
 
 
 def source_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.ndarray, np.ndarray, float] | None:

@@ -113,3 +113,26 @@ def test_surface_variation_is_zero_on_a_plane_and_above_the_gate_in_a_blob():
         _, fits[name], variation = pca_planes(points, neighbours, variation=True)
         assert np.all((variation >= lo) & (variation <= hi)), (name, variation.min(), variation.max())
     np.testing.assert_allclose(np.abs(fits["plane"][:, 2]), 1.0, atol=1e-9)
+
+
+def test_a_prefetched_scan_view_is_the_one_the_test_reads_and_gives_the_same_violations(scan_pair):
+    # The pipeline builds the target's range image on its channel threads while the coarse stage starts; the
+    # coarse stage's first test must wait for that one, not build a second, and read what a fresh pair reads.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from registration.preprocess import prepare
+    from registration.visibility import pose_violation, prefetch_scan_view, scan_view
+
+    p = scan_pair[0]
+    config = VisibilityConfig()
+    off = se3.make_T(se3.rotation_about_axis([0.0, 0.0, 1.0], 180.0), [0.0, 0.0, 0.0]) @ p.T_target_source
+    fresh = prepare(p.source, p.target, None)
+    early = prepare(p.source, p.target, None)
+    with ThreadPoolExecutor(2) as pool:
+        prefetch_scan_view(early, config, pool)
+        image, _, normals = scan_view(early, config)
+    assert image is early.cached_clouds(("range_image", config.pixel_spacings), lambda: None)
+    assert normals is early.cached_clouds(("source_sample_normals", config.sample_points), lambda: None)
+    for T in (p.T_target_source, off):
+        assert pose_violation(early, T, config) == pose_violation(fresh, T, config)
+    assert pose_violation(early, off, config) > LIMIT >= pose_violation(early, p.T_target_source, config)
