@@ -156,8 +156,12 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
     `failures_truth_fits_no_better`: the stage's pose scores at least as well as the truth (dense fitness, the
     stage's ranking score, within 0.01): the geometry cannot tell them apart there (a near-symmetric part), only a
-    prior can.
+    prior can. `part_symmetry` (registration.synthetic.pairs): how much of the generated part's surface the miss's
+    error maps onto the surface; `failures_part_symmetric` counts those at >= 0.99, symmetries of the part itself,
+    which no scan from any side could tell from the truth.
     """
+    from registration.synthetic.pairs import part_symmetry
+
     misses = []
     for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
         if err < 10.0:
@@ -169,12 +173,14 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
         vis_est, vis_gt = (pose_violation(prepared, X, VisibilityConfig()) for X in (T, pair.T_target_source))
         misses.append({"pair": k, "family": pair.family, "rot_err_deg": float(err), "flagged": bool(flag),
                        "dense_fitness": fit_est, "truth_dense_fitness": fit_gt,
-                       "visibility_violation": vis_est, "truth_visibility_violation": vis_gt})  # fmt: skip
+                       "visibility_violation": vis_est, "truth_visibility_violation": vis_gt,
+                       "part_symmetry": part_symmetry(pair, T)})  # fmt: skip
     return {
         "flagged_ambiguous": float(np.mean([bool(f) for f in flags])),
         "failures": len(misses),
         "failures_flagged": sum(m["flagged"] for m in misses),
         "failures_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
+        "failures_part_symmetric": sum(m["part_symmetry"] >= 0.99 for m in misses),
         "failures_detail": misses,
     }
 

@@ -196,3 +196,22 @@ def test_scanner_effects():
     c = erased.scan(T, np.random.default_rng(4)).points
     assert overlap_fraction(a, b) > 0.99
     assert overlap_fraction(a, c) < 0.97
+
+
+def test_part_symmetry_tells_a_symmetry_of_the_part_from_a_wrong_pose():
+    # `bench so3`'s pair 329, a gearbox housing, whose coarse miss is 180 deg off: the part (centred on its bounding
+    # box) maps onto itself by a half turn about its z axis, not about x, nor by a 30 deg turn.
+    from bench.coarse import so3_pair
+    from registration import se3
+    from registration.synthetic.pairs import part_symmetry
+
+    p = so3_pair(329, points=2000, light=True)
+    assert part_symmetry(p, p.T_target_source) == 1.0
+
+    def posed(axis, deg):  # the pose whose error is that turn of the part, in its own (world) frame
+        S = se3.make_T(se3.rotation_about_axis(axis, deg), np.zeros(3))
+        return se3.invert(p.T_world_target_sensor) @ S @ p.T_world_target_sensor @ p.T_target_source
+
+    assert part_symmetry(p, posed([0.0, 0.0, 1.0], 180.0)) >= 0.99
+    assert part_symmetry(p, posed([1.0, 0.0, 0.0], 180.0)) < 0.7
+    assert part_symmetry(p, posed([0.0, 0.0, 1.0], 30.0)) < 0.5

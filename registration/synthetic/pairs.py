@@ -166,3 +166,23 @@ def make_pair(seed: int, config: PairConfig | None = None, **overrides) -> ScanP
         view_angle_deg=angle,
         extra={"size_mm": float(part.params["size_mm"]), "tries": tries, "part_params": part.params},
     )
+
+
+def part_symmetry(pair: ScanPair, T_target_source: np.ndarray, tol_mm: float = 0.5, samples: int = 50_000) -> float:
+    """The fraction of the generated part's surface that the pose's error (the motion from the truth's placement of
+    the source to this pose's) maps within tol_mm of the surface. 1.0: the pose is a symmetry of the part itself,
+    so no scan of it, from any side, can tell it from the truth; below that some features break the symmetry."""
+    import open3d as o3d
+
+    part = make_part(pair.family, int(pair.extra["part_params"]["seed"]), float(pair.extra["size_mm"]))
+    vertices, triangles = o3d.utility.Vector3dVector(part.vertices), o3d.utility.Vector3iVector(part.triangles)
+    mesh = o3d.geometry.TriangleMesh(vertices, triangles)
+    o3d.utility.random.seed(0)  # the same surface sample every call
+    points = np.asarray(mesh.sample_points_uniformly(samples).points)
+    # The error in the target's sensor frame, carried into the part's (world) frame.
+    T_error = np.asarray(T_target_source, dtype=np.float64) @ se3.invert(pair.T_target_source)
+    S = pair.T_world_target_sensor @ T_error @ se3.invert(pair.T_world_target_sensor)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    distance = scene.compute_distance(o3d.core.Tensor(transform(S, points).astype(np.float32))).numpy()
+    return float(np.mean(distance <= tol_mm))
