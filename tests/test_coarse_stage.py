@@ -414,6 +414,18 @@ def test_the_leaders_flip_is_screened_densely_even_where_it_verifies_far_below_t
     assert r.extra["ambiguous"] and "180 deg" in r.extra["ambiguous"]
 
 
+def test_a_robot_poses_flip_is_not_screened_past_the_finalist_margin():
+    # `bench coarse`'s 200k-point SO(3) pair 105 with its robot prior (a gearbox housing): the prior verifies 0.96,
+    # its major-axis flip 0.67. Screened whatever its fitness (as the leader's flips are without a prior) the flip
+    # won, 180 deg off; a robot pose's flips compete only within the finalist margin, and the prior stands.
+    from bench.coarse import robot_prior, so3_pair
+
+    p = so3_pair(105)
+    r = coarse_align(p.source, p.target, CoarseConfig(), prior_T_target_source=robot_prior(p, 105))
+    assert r.extra["chosen"] == "prior", r.message
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 2.0
+
+
 def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():
     from registration.coarse.stage import _quarter_turns
 

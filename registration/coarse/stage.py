@@ -437,9 +437,12 @@ def _decide(
     time over more hypotheses) keeps its scores.
     """
     top = max(h["fitness"] for h in hypotheses)
+    # Not a robot pose's flips: on bench coarse's 200k-point SO(3) pair 105 with a prior (a gearbox housing) the
+    # prior's flip, verified 0.29 below it, reached the screen and won, 180 deg off.
     finalists = [
         h for h in hypotheses
-        if h["fitness"] >= top - config.finalist_margin or (config.screen_symmetric and h.get("symmetric_to"))
+        if h["fitness"] >= top - config.finalist_margin
+        or (config.screen_symmetric and h.get("symmetric_to") not in (None, "prior"))
     ]  # fmt: skip
     fine_voxel = voxel / config.fine_factor
     # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
