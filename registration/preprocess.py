@@ -230,11 +230,15 @@ class Prepared:
     target_strays: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)
     source_strays: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)  # the same, of the source
     _levels: dict = field(default_factory=dict, repr=False)
-    # Open3D clouds per level (normals estimated): not picklable, so dropped when the pair is sent to a worker.
+    # Open3D clouds per level (normals estimated), KD-trees, range images: what `cached_clouds` made.
     _clouds: dict = field(default_factory=dict, repr=False)
+    _portable: set = field(default_factory=set, repr=False)  # the keys of `_clouds` that travel with the pair
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_clouds": {}}
+        # Open3D clouds and KD-trees do not pickle, so a worker builds them again. Plain arrays made with
+        # `portable` (range images, samples) travel, so that the flow's load task builds them once for every task.
+        kept = {k: v for k, v in self._clouds.items() if k in self._portable and not isinstance(v, Future)}
+        return {**self.__dict__, "_clouds": kept, "_portable": set(kept)}
 
     def with_init(self, init_T_target_source: np.ndarray, init_voxel_mm: float | None = None) -> Prepared:
         """The same pair seeded with another initial guess, sharing the level caches (no second preparation);
@@ -249,11 +253,14 @@ class Prepared:
         the two channels in threads never see each other's levels. On one shared cache NDT's levels, and its pose,
         varied with the threads' timing (a weakly held demo gearbox housing: the fused pose 0.09 or 0.56 mm GT RMS
         from run to run), and the flow's NDT ended 0.17 mm from `register`'s."""
-        return dataclasses.replace(self, _levels={}, _clouds={})
+        return dataclasses.replace(self, _levels={}, _clouds={}, _portable=set())
 
-    def cached_clouds(self, key: tuple, make: Callable) -> tuple:
+    def cached_clouds(self, key: tuple, make: Callable, portable: bool = False) -> tuple:
         """make() once per key: level clouds depend on the pair and the level, never on the initial guess. A key
-        `prefetch` started is waited for, not made again."""
+        `prefetch` started is waited for, not made again. `portable`: the value pickles (plain arrays), so it is
+        sent along with the pair to another process."""
+        if portable:
+            self._portable.add(key)
         if key not in self._clouds:
             self._clouds[key] = make()
         value = self._clouds[key]
@@ -261,19 +268,21 @@ class Prepared:
             value = self._clouds[key] = value.result()
         return value
 
-    def prefetch(self, key: tuple, make: Callable, executor: Executor) -> None:
+    def prefetch(self, key: tuple, make: Callable, executor: Executor, portable: bool = False) -> None:
         """Start make() for key on executor (a thread pool: the cache is this process's), unless it is cached."""
+        if portable:
+            self._portable.add(key)
         if key not in self._clouds:
             self._clouds[key] = executor.submit(make)
 
     def source_sample(self, n: int) -> np.ndarray:
         """A fixed random subset of the source (n points), drawn once per pair: every pose scored on it (the coarse
         stage's dense fitness, the visibility test) sees the same points."""
-        return self.cached_clouds(("source_sample", n), lambda: random_subset(self.source, n, seed=1))
+        return self.cached_clouds(("source_sample", n), lambda: random_subset(self.source, n, seed=1), portable=True)
 
     def target_sample(self, n: int) -> np.ndarray:
         """The same of the target (the visibility test against the source's sensor)."""
-        return self.cached_clouds(("target_sample", n), lambda: random_subset(self.target, n, seed=2))
+        return self.cached_clouds(("target_sample", n), lambda: random_subset(self.target, n, seed=2), portable=True)
 
     def dense_fitness(self, T_target_source: np.ndarray, gate_mm: float, n_points: int) -> float:
         """Fraction of a raw source sample within gate_mm of a raw target point: at a gate near the point spacing a

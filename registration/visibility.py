@@ -218,11 +218,11 @@ def scan_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.nda
     """(the target's range image, the tested source sample, its normals), cached on the prepared pair; None when the
     target cannot be a raw scan in its sensor frame."""
     (image_key, make_image), (normals_key, make_normals) = _scan_view_makers(p, config).items()
-    image = p.cached_clouds(image_key, make_image)
+    image = p.cached_clouds(image_key, make_image, portable=True)
     if image is None:
         return None
     sample = p.source_sample(config.sample_points)  # the coarse stage's dense fitness scores the same points
-    return image, sample, p.cached_clouds(normals_key, make_normals)
+    return image, sample, p.cached_clouds(normals_key, make_normals, portable=True)
 
 
 def prefetch_scan_view(p: Prepared, config: VisibilityConfig, executor: Executor) -> None:
@@ -230,7 +230,14 @@ def prefetch_scan_view(p: Prepared, config: VisibilityConfig, executor: Executor
     instead of building it on the caller's."""
     if config.enabled:
         for key, make in _scan_view_makers(p, config).items():
-            p.prefetch(key, make, executor)
+            p.prefetch(key, make, executor, portable=True)
+
+
+def build_views(p: Prepared, config: VisibilityConfig) -> None:
+    """Build what the visibility tests read, here and now. The flow's load task does: the views travel with the
+    pair (portable cache entries), so the coarse and fuse tasks, each on its own copy, do not build them again."""
+    if config.enabled and scan_view(p, config) is not None and config.source_is_scan:
+        source_view(p, config)
 
 
 def source_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.ndarray, np.ndarray, float] | None:
@@ -253,7 +260,7 @@ def source_view(p: Prepared, config: VisibilityConfig) -> tuple[RangeImage, np.n
         return image, sample, np.where(planar[:, None], normals, np.nan), spacing
 
     key = ("source_view", config.pixel_spacings, config.sample_points, config.max_surface_variation)
-    return p.cached_clouds(key, make)
+    return p.cached_clouds(key, make, portable=True)
 
 
 def pose_violations(

@@ -3,7 +3,8 @@
 Every task takes the small `RunSpec` (config, model versions, where results go) and the pair's arrays
 (a `PairData`, which prefect_ray hands over as a Ray object ref, so it travels through Ray's object store).
 The load task also prepares the pair once (`registration.preprocess.prepare`: stray returns dropped, scale,
-voxel levels); the coarse, ICP and NDT tasks reuse that `Prepared` from the pair instead of each preparing again.
+voxel levels) and builds the target's range image; the coarse, ICP, NDT and fuse tasks reuse that `Prepared` from
+the pair instead of each preparing again.
 Prefect caching is off (NO_CACHE): a pair is skipped by its catalog key (content hashes + config
 fingerprint + model versions), which also holds across nights, unlike Prefect's default run-scoped key.
 """
@@ -121,6 +122,7 @@ def prepared(pair: PairData):
 def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData:
     """Read both scans of the pair (InputError names a bad file), check them as the pipeline does, prepare once."""
     from registration.preprocess import as_points, prepare
+    from registration.visibility import build_views
 
     try:
         pair = load_pair(ref)
@@ -138,6 +140,9 @@ def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData
         pair.prepared = prepare(pair.source, pair.target, None)
     except ValueError as e:  # names "source" or "target"
         raise BadScan(f"{ref.pair_id}: {e}") from None
+    # The target's range image, once: the coarse task tests poses against it and the fuse task the final pose, each
+    # on its own copy of the pair, and each built it again (0.15 s a pair at 200k points).
+    build_views(pair.prepared, config_for(spec).coarse.visibility)
     return pair
 
 

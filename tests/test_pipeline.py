@@ -476,6 +476,9 @@ def test_the_flows_tasks_register_a_pair_to_the_pose_register_gives(config, mode
         return pickle.loads(pickle.dumps(x))
 
     pair = wire(load_pair_task.fn(ref, spec))
+    # The load task's range image travels with the pair: the coarse and fuse tasks read it, not one of their own.
+    visibility = config.coarse.visibility
+    assert pair.prepared.cached_clouds(("range_image", visibility.pixel_spacings), lambda: None) is not None
     coarse = wire(coarse_task.fn(wire(pair), spec))
     channels = {"icp": wire(icp_task.fn(wire(pair), coarse, spec)), "ndt": wire(ndt_task.fn(wire(pair), coarse, spec))}
     fused = fuse_task.fn(wire(pair), channels["icp"], channels["ndt"], spec, coarse=coarse)

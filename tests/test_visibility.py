@@ -136,3 +136,36 @@ def test_a_prefetched_scan_view_is_the_one_the_test_reads_and_gives_the_same_vio
     for T in (p.T_target_source, off):
         assert pose_violation(early, T, config) == pose_violation(fresh, T, config)
     assert pose_violation(early, off, config) > LIMIT >= pose_violation(early, p.T_target_source, config)
+
+
+def test_a_built_scan_view_travels_with_the_pair_and_reads_as_a_fresh_one(scan_pair):
+    # The flow's load task builds the views once; the coarse and fuse tasks get the pair through Ray's object store.
+    # What pickles (range images, samples, normals) must arrive, what does not (Open3D clouds, a view still being
+    # built on a thread) must be dropped, and the arrived view must rule on a pose as a fresh pair's does.
+    import pickle
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from registration.preprocess import prepare
+    from registration.visibility import build_views, pose_violations
+
+    p = scan_pair[0]
+    config = VisibilityConfig(source_is_scan=True)
+    off = se3.make_T(se3.rotation_about_axis([0.0, 0.0, 1.0], 180.0), [0.0, 0.0, 0.0]) @ p.T_target_source
+    loaded = prepare(p.source, p.target, None)
+    build_views(loaded, config)
+    loaded.cached_clouds(("not portable",), lambda: "an Open3D cloud")
+    release = threading.Event()
+    with ThreadPoolExecutor(1) as pool:
+        loaded.prefetch(("in flight",), lambda: release.wait(), pool, portable=True)
+        arrived = pickle.loads(pickle.dumps(loaded))
+        release.set()
+    image_key = ("range_image", config.pixel_spacings)
+    assert arrived.cached_clouds(image_key, lambda: None) is not None
+    assert arrived.cached_clouds(("not portable",), lambda: None) is None
+    assert arrived.cached_clouds(("in flight",), lambda: "made again") == "made again"
+    fresh = prepare(p.source, p.target, None)
+    for T in (p.T_target_source, off):
+        assert pose_violations(arrived, T, config) == pose_violations(fresh, T, config)
+    forward, reverse = pose_violations(arrived, off, config)
+    assert min(forward, reverse) > LIMIT >= max(pose_violations(arrived, p.T_target_source, config))
