@@ -151,6 +151,11 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, f
     return row
 
 
+# A miss whose pose leaves at most 0.1 % of the source off the part's surface and in the target's sight (20 of the
+# 20,000 tested points: the noise a right pose leaves) is one the two scans cannot tell from the truth.
+INDISTINGUISHABLE = 0.999
+
+
 def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
     """How the coarse stage's misses (>= 10 deg) look: flagged ambiguous, and whether the truth fitted better.
 
@@ -158,9 +163,12 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
     stage's ranking score, within 0.01): the geometry cannot tell them apart there (a near-symmetric part), only a
     prior can. `part_symmetry` (registration.synthetic.pairs): how much of the generated part's surface the miss's
     error maps onto the surface; `failures_part_symmetric` counts those at >= 0.99, symmetries of the part itself,
-    which no scan from any side could tell from the truth.
+    which no scan from any side could tell from the truth. `two_view_consistency`: how much of the source the miss
+    puts on the part's surface or where the target's sensor could not see; `failures_indistinguishable` counts those
+    at >= 0.999, which the two scans fit as well as the truth (no method given only them could tell), a superset of
+    the part's symmetries.
     """
-    from registration.synthetic.pairs import part_symmetry
+    from registration.synthetic.pairs import part_symmetry, two_view_consistency
 
     misses = []
     for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
@@ -174,13 +182,15 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
         misses.append({"pair": k, "family": pair.family, "rot_err_deg": float(err), "flagged": bool(flag),
                        "dense_fitness": fit_est, "truth_dense_fitness": fit_gt,
                        "visibility_violation": vis_est, "truth_visibility_violation": vis_gt,
-                       "part_symmetry": part_symmetry(pair, T)})  # fmt: skip
+                       "part_symmetry": part_symmetry(pair, T),
+                       "two_view_consistency": two_view_consistency(pair, T)})  # fmt: skip
     return {
         "flagged_ambiguous": float(np.mean([bool(f) for f in flags])),
         "failures": len(misses),
         "failures_flagged": sum(m["flagged"] for m in misses),
         "failures_truth_fits_no_better": sum(m["truth_dense_fitness"] <= m["dense_fitness"] + 0.01 for m in misses),
         "failures_part_symmetric": sum(m["part_symmetry"] >= 0.99 for m in misses),
+        "failures_indistinguishable": sum(m["two_view_consistency"] >= INDISTINGUISHABLE for m in misses),
         "failures_detail": misses,
     }
 

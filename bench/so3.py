@@ -47,7 +47,7 @@ def run(
     n = pairs or (4 if quick else 640)
     points = points or (20_000 if quick else 200_000)
     model = load_coarse_model()
-    per_pair, misses, truth_no_better, part_symmetric = [], [], 0, 0
+    per_pair, misses, truth_no_better, part_symmetric, indistinguishable = [], [], 0, 0, 0
     for start in range(first, first + n, CHUNK):
         chunk = _pairs(min(CHUNK, first + n - start), "uniform", points, SO3_OFFSET + start, light=True)
         Ts, errs, flags = [], [], []
@@ -67,6 +67,7 @@ def run(
         misses += [{**m, "pair": start + m["pair"]} for m in analysis["failures_detail"]]
         truth_no_better += analysis["failures_truth_fits_no_better"]
         part_symmetric += analysis["failures_part_symmetric"]
+        indistinguishable += analysis["failures_indistinguishable"]
         del chunk
     # What a user gets for each miss: the whole pipeline (fine stage, fusion, the final visibility review) on it,
     # the missed pairs generated again (a dozen, not the whole run).
@@ -96,6 +97,10 @@ def run(
             "misses_flagged": sum(m["flagged"] for m in misses),
             "misses_truth_fits_no_better": truth_no_better,
             "misses_part_symmetric": part_symmetric,
+            # Misses the two scans fit as well as the truth: counted right, the rate no two-view method could beat
+            # on these pairs without luck (a reading beside the target, not the target).
+            "misses_indistinguishable": indistinguishable,
+            "within_10deg_or_indistinguishable": (within + indistinguishable) / max(len(per_pair), 1),
             "flagged_ambiguous": sum(p["flagged"] for p in per_pair) / max(len(per_pair), 1),
             "target": target,
             "target_reading": _target_reading(ci95, target),

@@ -160,6 +160,13 @@ class RangeImage:
         _, _, _, _, r_target = self._lookup(points)
         return np.isfinite(r_target) & (np.linalg.norm(points, axis=1) <= r_target + depth_tol_mm)
 
+    def hidden(self, points: np.ndarray, depth_tol_mm: float) -> np.ndarray:
+        """Which points the sensor could not have seen: off its image, or behind the nearest return of their pixel's
+        neighbourhood by more than `depth_tol_mm`. A pixel without a return is not hiding anything (the beams went
+        through, or grazed a surface)."""
+        _, in_image, _, _, r_target = self._lookup(points)
+        return ~in_image | (np.isfinite(r_target) & (np.linalg.norm(points, axis=1) > r_target + depth_tol_mm))
+
     def _lookup(self, points: np.ndarray) -> tuple[np.ndarray, ...]:
         """(depth along the image axis, in the image, pixel row, pixel column, the pixel's nearest range or inf) of
         sensor-frame points; row and column are clipped into the image."""

@@ -215,3 +215,30 @@ def test_part_symmetry_tells_a_symmetry_of_the_part_from_a_wrong_pose():
     assert part_symmetry(p, posed([0.0, 0.0, 1.0], 180.0)) >= 0.99
     assert part_symmetry(p, posed([1.0, 0.0, 0.0], 180.0)) < 0.7
     assert part_symmetry(p, posed([0.0, 0.0, 1.0], 30.0)) < 0.5
+
+
+def test_two_view_consistency_tells_a_turn_the_two_scans_cannot_see_from_one_they_can():
+    # `bench so3`'s misses 87 and 293, pump bodies turned about the bore (a quarter and an eighth turn), neither a
+    # symmetry of the part (its stubs and bolt holes break it). Pump body 87's scans fit its turn as well as the
+    # truth: every source point lands on the part or where the target's sensor could not see. 293's turn puts its
+    # stubs' points where the target's sensor saw through, which a two-view method could in principle catch.
+    from bench.coarse import INDISTINGUISHABLE, so3_pair
+    from registration import se3
+    from registration.synthetic.pairs import part_symmetry, two_view_consistency
+    from registration.synthetic.parts import make_part
+
+    def about_bore(p, deg):  # the part turned about its bore (the bottom flange's centre line), in the target frame
+        v = make_part(p.family, int(p.extra["part_params"]["seed"]), float(p.extra["size_mm"])).vertices
+        flange = v[v[:, 2] <= v[:, 2].min() + 1e-6]
+        c = np.r_[(flange[:, :2].min(axis=0) + flange[:, :2].max(axis=0)) / 2, 0.0]
+        S = se3.make_T(None, c) @ se3.make_T(se3.rotation_about_axis([0, 0, 1], deg), None) @ se3.make_T(None, -c)
+        return se3.invert(p.T_world_target_sensor) @ S @ p.T_world_target_sensor @ p.T_target_source
+
+    hidden, seen = so3_pair(87, points=20_000, light=True), so3_pair(293, points=20_000, light=True)
+    for p in (hidden, seen):
+        assert two_view_consistency(p, p.T_target_source) >= INDISTINGUISHABLE
+    assert part_symmetry(hidden, about_bore(hidden, -90.0)) < 0.95  # not a symmetry of the part ...
+    assert two_view_consistency(hidden, about_bore(hidden, -90.0)) >= INDISTINGUISHABLE  # ... yet unseen by both
+    assert two_view_consistency(seen, about_bore(seen, 45.0)) < 0.995
+    tipped = se3.make_T(se3.rotation_about_axis([1.0, 0.0, 0.0], 30.0), None) @ hidden.T_target_source
+    assert two_view_consistency(hidden, tipped) < 0.9

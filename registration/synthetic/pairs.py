@@ -168,21 +168,58 @@ def make_pair(seed: int, config: PairConfig | None = None, **overrides) -> ScanP
     )
 
 
+def _part_surface(pair: ScanPair):
+    """(the generated part's mesh, a raycasting scene of it for distances), in the part's (world) frame."""
+    import open3d as o3d
+
+    part = make_part(pair.family, int(pair.extra["part_params"]["seed"]), float(pair.extra["size_mm"]))
+    vertices, triangles = o3d.utility.Vector3dVector(part.vertices), o3d.utility.Vector3iVector(part.triangles)
+    mesh = o3d.geometry.TriangleMesh(vertices, triangles)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return mesh, scene
+
+
+def _distance_mm(scene, points: np.ndarray) -> np.ndarray:
+    import open3d as o3d
+
+    return scene.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
+
+
 def part_symmetry(pair: ScanPair, T_target_source: np.ndarray, tol_mm: float = 0.5, samples: int = 50_000) -> float:
     """The fraction of the generated part's surface that the pose's error (the motion from the truth's placement of
     the source to this pose's) maps within tol_mm of the surface. 1.0: the pose is a symmetry of the part itself,
     so no scan of it, from any side, can tell it from the truth; below that some features break the symmetry."""
     import open3d as o3d
 
-    part = make_part(pair.family, int(pair.extra["part_params"]["seed"]), float(pair.extra["size_mm"]))
-    vertices, triangles = o3d.utility.Vector3dVector(part.vertices), o3d.utility.Vector3iVector(part.triangles)
-    mesh = o3d.geometry.TriangleMesh(vertices, triangles)
+    mesh, scene = _part_surface(pair)
     o3d.utility.random.seed(0)  # the same surface sample every call
     points = np.asarray(mesh.sample_points_uniformly(samples).points)
     # The error in the target's sensor frame, carried into the part's (world) frame.
     T_error = np.asarray(T_target_source, dtype=np.float64) @ se3.invert(pair.T_target_source)
     S = pair.T_world_target_sensor @ T_error @ se3.invert(pair.T_world_target_sensor)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    distance = scene.compute_distance(o3d.core.Tensor(transform(S, points).astype(np.float32))).numpy()
-    return float(np.mean(distance <= tol_mm))
+    return float(np.mean(_distance_mm(scene, transform(S, points)) <= tol_mm))
+
+
+def two_view_consistency(
+    pair: ScanPair, T_target_source: np.ndarray, tol_mm: float = 0.5, depth_spacings: float = 3.0,
+    samples: int = 20_000,
+) -> float:  # fmt: skip
+    """The fraction of the source scan that this pose puts on the generated part's surface (within tol_mm) or where
+    the target's sensor could not have seen it (behind its nearest return by more than depth_spacings point
+    spacings, or off its image). 1.0: the two scans are as consistent with the part under this pose as under the
+    truth, so no method given only the two scans, a CAD model's silhouette aside, can tell the two poses apart. A
+    point on a pixel the target's sensor saw through counts as inconsistent, so a pose is called indistinguishable
+    only where it truly is. Needs the target as a raw scan in its sensor frame, as the generator makes it."""
+    from registration.preprocess import point_spacing_mm, random_subset
+    from registration.visibility import RangeImage
+
+    _, scene = _part_surface(pair)
+    source = random_subset(np.asarray(pair.source, dtype=np.float64), samples, seed=0)
+    T = np.asarray(T_target_source, dtype=np.float64)
+    on_part = _distance_mm(scene, transform(pair.T_world_target_sensor @ T, source)) <= tol_mm
+    spacing = point_spacing_mm(pair.target)
+    image = RangeImage.for_scan(pair.target, spacing)
+    if image is None:
+        raise ValueError(f"{pair.family} pair: its target is not a raw scan in its sensor frame")
+    return float(np.mean(on_part | image.hidden(se3.apply(T, source), depth_spacings * spacing)))
