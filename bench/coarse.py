@@ -294,6 +294,25 @@ NETWORKS = (
 )
 
 
+def networks() -> dict:
+    """The network rows' models by method name: the shipped Efficient DCP and its DCP-v2 baseline."""
+    weights = shipped_weights_path().parent
+    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / BASELINE_NAME)}
+    models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
+    models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
+    models["efficient_dcp_dcp_head"] = models["efficient_dcp"]
+    return models
+
+
+def network_predict(method: str, models: dict, pair) -> np.ndarray:
+    """A network row's pose: one pass, `_2pass` (run again on its own output), `_settled`, or `_dcp_head`."""
+    passes = {"iterations": 2 if method.endswith("_2pass") else 1}
+    if method.endswith("_settled"):
+        passes = SETTLED_PASSES
+    head = DCP_HEAD if method.endswith("_dcp_head") else HeadConfig()
+    return models[method].predict(pair.source, pair.target, head=head, **passes)
+
+
 def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_slow: int, progress=None) -> list[dict]:
     """One row per method: the networks on every pair, the slower global methods on the first n_slow."""
     rows = []
@@ -302,13 +321,7 @@ def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_
         subset = pairs if method in NETWORKS else pairs[:n_slow]
         for p in subset:
             if method in models:
-                passes = {"iterations": 2 if method.endswith("_2pass") else 1}
-                if method.endswith("_settled"):
-                    passes = SETTLED_PASSES
-                head = DCP_HEAD if method.endswith("_dcp_head") else HeadConfig()
-                T, s = _timed(
-                    lambda p=p, m=models[method], kw=passes, h=head: m.predict(p.source, p.target, head=h, **kw)
-                )
+                T, s = _timed(lambda p=p, m=method: network_predict(m, models, p))
             elif method in ("fpfh_ransac", "fgr"):
                 cfg = FallbackConfig(method="ransac" if method == "fpfh_ransac" else "fgr")
                 r, s = _timed(lambda p=p, cfg=cfg: global_register(p.source, p.target, cfg))
@@ -352,11 +365,7 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(1)
     t_start = time.time()
-    weights = shipped_weights_path().parent
-    models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / BASELINE_NAME)}
-    models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
-    models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
-    models["efficient_dcp_dcp_head"] = models["efficient_dcp"]
+    models = networks()
     # Under load on 2 shared cores the coarse stage takes 10-30 s a pair: the slow methods get fewer pairs.
     # 160 SO(3) pairs: one miss is 0.6 %, so the 99.5 % target is at least resolvable to a miss or two.
     n_t1, n_slow, n_so3, points = (10, 5, 5, 4000) if quick else (50, 15, 160, 6000)

@@ -1,4 +1,4 @@
-"""`medpnet bench fine|coarse|so3|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
+"""`medpnet bench fine|coarse|table1|so3|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
 
 from __future__ import annotations
 
@@ -45,6 +45,16 @@ def coarse(
 ):
     """Table 1 and the attention cost: Efficient DCP vs DCP-v2, FPFH+RANSAC and FGR."""
     _run("coarse", quick, out, so3_pairs=so3_pairs)
+
+
+@bench_app.command("table1")
+def table1(
+    quick: bool = QUICK,
+    out: Path = OUT,
+    pairs: int = typer.Option(None, "--pairs", help="Table 1 test pairs (default 400; 6 with --quick)."),
+):
+    """Efficient DCP vs DCP-v2 on enough table 1 pairs to read the targets: rows and paired bootstrap intervals."""
+    _run("table1", quick, out, pairs=pairs)
 
 
 @bench_app.command("so3")

@@ -1,0 +1,112 @@
+"""`medpnet bench table1`: Efficient DCP against DCP-v2 on enough table 1 pairs to tell them apart.
+
+`bench coarse` runs the networks on 50 table 1 test pairs, beside the slower global methods. On our generator's
+pairs the error has a long tail (a few pairs 10-30 deg off, turned about a near-symmetric part's axis), so the
+RMSE over 50 pairs depends on how many of those the 50 hold: the first 50 held fewer than the split does. This
+bench runs the two networks, one pass and settled, on as many pairs (default 400, the first 50 being bench coarse's),
+and reads both issue 5 targets on them: the paper's RMSE(R) <= 2.2 and MAE(R) <= 1.35 deg, and "better than DCP-v2
+trained on the same budget", as a paired bootstrap interval of DCP-v2's RMSE and MAE minus Efficient DCP's
+(above zero: Efficient DCP better, below: worse, across zero: these pairs cannot tell).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from bench.coarse import _pairs, _row, _timed, network_predict, networks
+from bench.common import machine, now_utc, write_results
+from registration import se3
+
+METHODS = ("efficient_dcp", "dcp_v2", "efficient_dcp_settled", "dcp_v2_settled")
+
+
+def euler_errors_deg(T_est: list, T_gt: list) -> np.ndarray:
+    """(N, 3) absolute (z, y, x) Euler angle errors, wrapped into [0, 180]: what table 1's RMSE and MAE average."""
+    e = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_est])
+    g = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_gt])
+    return np.abs((e - g + 180.0) % 360.0 - 180.0)
+
+
+def paired_interval(ours: np.ndarray, baseline: np.ndarray, resamples: int = 4000, seed: int = 0) -> dict:
+    """95 % bootstrap intervals (pairs resampled together) of the baseline's RMSE and MAE minus ours."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(ours), (resamples, len(ours)))
+
+    def rmse(e):
+        return np.sqrt(np.mean(e**2, axis=(-2, -1)))
+
+    def mae(e):
+        return np.mean(e, axis=(-2, -1))
+
+    out = {}
+    for name, stat in (("rmse_r", rmse), ("mae_r", mae)):
+        diff = stat(baseline[idx]) - stat(ours[idx])
+        lo, hi = np.percentile(diff, [2.5, 97.5])
+        out[f"baseline_minus_ours_{name}"] = float(stat(baseline) - stat(ours))
+        out[f"baseline_minus_ours_{name}_ci95"] = [float(lo), float(hi)]
+        out[f"{name}_reading"] = "ours better" if lo > 0 else "baseline better" if hi < 0 else "cannot tell"
+    out["pairs_ours_closer"] = int(np.sum(ours.max(axis=1) < baseline.max(axis=1)))
+    return out
+
+
+def run(quick: bool, out: Path, progress=None, pairs: int | None = None) -> dict:
+    """The four network rows on `pairs` table 1 test pairs, with the paired readings; write `out`."""
+    started, t_start = now_utc(), time.time()
+    n = pairs or (6 if quick else 400)
+    points = 4000 if quick else 6000
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(1)  # as bench coarse: one thread is faster than two spinning on these shared cores
+    try:
+        models = networks()
+        poses = {m: [] for m in METHODS}
+        seconds = {m: [] for m in METHODS}
+        test_pairs = _pairs(n, "per_axis", points, 0, light=True)  # 6k points: 400 light pairs hold ~100 MB
+        for p in test_pairs:
+            for method in METHODS:
+                T, s = _timed(lambda p=p, m=method: network_predict(m, models, p))
+                poses[method].append(T)
+                seconds[method].append(s)
+            if progress:
+                progress(1)
+    finally:
+        torch.set_num_threads(threads_before)
+    rows = [_row(m, "table1", poses[m], test_pairs, seconds[m]) for m in METHODS]
+    truths = [p.T_target_source for p in test_pairs]
+    errors = {m: euler_errors_deg(poses[m], truths) for m in METHODS}
+    first = min(50, n)
+
+    def get(method, key):
+        return next(r[key] for r in rows if r["method"] == method)
+
+    ratios = {
+        "pairs": n,
+        "efficient_rmse_r_deg": get("efficient_dcp", "rmse_r"),
+        "efficient_mae_r_deg": get("efficient_dcp", "mae_r"),
+        "dcp_v2_rmse_r_deg": get("dcp_v2", "rmse_r"),
+        "dcp_v2_mae_r_deg": get("dcp_v2", "mae_r"),
+        "efficient_rmse_r_target_met": get("efficient_dcp", "rmse_r") <= 2.2,
+        "efficient_mae_r_target_met": get("efficient_dcp", "mae_r") <= 1.35,
+        "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "rmse_r"),
+        "efficient_settled_mae_r_deg": get("efficient_dcp_settled", "mae_r"),
+        # bench coarse's 50 pairs, from the same poses: how far they sit from the whole sample
+        f"efficient_rmse_r_deg_first_{first}": float(np.sqrt(np.mean(errors["efficient_dcp"][:first] ** 2))),
+        f"efficient_mae_r_deg_first_{first}": float(np.mean(errors["efficient_dcp"][:first])),
+        "one_pass": paired_interval(errors["efficient_dcp"], errors["dcp_v2"]),
+        "settled": paired_interval(errors["efficient_dcp_settled"], errors["dcp_v2_settled"]),
+    }
+    result = {
+        "bench": "table1",
+        "protocol": {"pairs": n, "points_per_view": points, "rotation": "per_axis U[0, 60 deg]", "first_pair": 0},
+        "rows": rows,
+        "ratios": ratios,
+        "models": {m: models[m].version for m in METHODS},
+        "quick": quick,
+        "seconds": time.time() - t_start,
+        "machine": machine(),
+        "started": started,
+    }
+    return write_results(out, result)
