@@ -333,7 +333,8 @@ class Doc:
 # ---------- tables ----------
 
 
-def table1(doc: Doc, coarse: BenchFile) -> None:
+def table1(doc: Doc, coarse: BenchFile, more: BenchFile | None = None) -> None:
+    """Table 1 from coarse.json, then the same networks on more pairs from table1.json (`bench table1`)."""
     doc.h(2, "Table 1: coarse registration (Efficient DCP and peers)")
     headers = [
         "Model",
@@ -348,27 +349,33 @@ def table1(doc: Doc, coarse: BenchFile) -> None:
         "RMSE(R) vs paper",
     ]
     rows = [[name, "paper", *(fmt(v, 7) for v in vals), "", ""] for name, vals in PAPER_TABLE1.items()]
-    for (method, condition), rs in group(coarse.rows, "method", "condition").items():
-        # Only the paper's own protocol compares with its figures (not, e.g., uniform SO(3) rotations).
-        same_protocol = "table1" in str(condition) or len({_hashable(r.get("condition")) for r in coarse.rows}) == 1
-        paper = PAPER_TABLE1.get(PAPER_NAME.get(method, "")) if same_protocol else None
-        rmse_r = aggregate(rs, "rmse_r")
-        rows.append(
-            [
-                str(method),
-                f"here: {condition}" + (f" (n={len(rs)})" if len(rs) > 1 else ""),
-                *(fmt(aggregate(rs, k)) for k in PAPER_TABLE1_COLUMNS),
-                fmt(aggregate(rs, "seconds", "median")),
-                ratio_text(rmse_r, paper[2] if paper else None),
-            ]
-        )
+    sources = [(coarse, "")] + ([(more, f" ({more.name}.json)")] if more is not None and more.rows else [])
+    for bench, where in sources:
+        for (method, condition), rs in group(bench.rows, "method", "condition").items():
+            # Only the paper's own protocol compares with its figures (not, e.g., uniform SO(3) rotations).
+            same_protocol = "table1" in str(condition) or len({_hashable(r.get("condition")) for r in bench.rows}) == 1
+            paper = PAPER_TABLE1.get(PAPER_NAME.get(method, "")) if same_protocol else None
+            rmse_r = aggregate(rs, "rmse_r")
+            pairs = rs[0].get("pairs") if len(rs) == 1 else None
+            rows.append(
+                [
+                    str(method),
+                    f"here: {condition}"
+                    + (f", {pairs} pairs" if where and pairs else "")
+                    + where
+                    + (f" (n={len(rs)})" if len(rs) > 1 else ""),
+                    *(fmt(aggregate(rs, k)) for k in PAPER_TABLE1_COLUMNS),
+                    fmt(aggregate(rs, "seconds", "median")),
+                    ratio_text(rmse_r, paper[2] if paper else None),
+                ]
+            )
     if not coarse.rows:
         rows.append(["efficient_dcp", "here", *[NOT_MEASURED] * 7, ""])
     doc.table(headers, rows)
     doc.p(
         "R in degrees (Euler angles, as DCP computes them); t measured here in mm. The paper does not give the unit "
         "of t, and its values (0.0002-0.1) suggest clouds scaled to the unit sphere: compare the rotation columns. "
-        f"Measured: {coarse.provenance()}."
+        f"Measured: {coarse.provenance()}" + (f"; {more.provenance()}" if more is not None and more.rows else "") + "."
     )
 
 
@@ -889,7 +896,7 @@ def build_report(
             for bf in files.values()
         ],
     )
-    table1(doc, files["coarse"])
+    table1(doc, files["coarse"], files.get("table1"))
     table2(doc, files["fine"])
     table3(doc, files["fine"])
     table4(doc, files["medpnet"])
@@ -916,7 +923,11 @@ def build_report(
     doc.h(2, "Everything else the benchmarks recorded")
     for bf in files.values():
         generic_sections(doc, bf)
-        if bf.name not in ("coarse", "fine", "medpnet") and isinstance((bf.data or {}).get("rows"), list) and bf.rows:
+        if (
+            bf.name not in ("coarse", "table1", "fine", "medpnet")
+            and isinstance((bf.data or {}).get("rows"), list)
+            and bf.rows
+        ):
             cols = list(dict.fromkeys(k for r in bf.rows for k in r if not isinstance(r[k], dict | list)))[:12]
             doc.h(3, f"{bf.name}: rows")
             doc.table(cols, [[fmt(r.get(c)) if r.get(c) is not None else "" for c in cols] for r in bf.rows[:60]])

@@ -239,3 +239,20 @@ def test_no_bench_file_shape_makes_the_report_fail(tmp_path):
             (d / f"{name}.json").write_text(json.dumps(data) if (i, name) != (2, "flow") else "[1, 2")
         paths = report.build_report(d, d / "out")
         assert "1.17245" in paths["report.md"].read_text()
+
+
+def test_table_1_adds_bench_table1s_rows_on_more_pairs_beside_bench_coarses(tmp_path):
+    (tmp_path / "coarse.json").write_text(json.dumps(_coarse()))
+    more = {
+        "rows": [dict(_coarse()["rows"][0], condition="table1", rmse_r=2.86, mse_r=2.86**2, pairs=400)],
+        "machine": MACHINE,
+        "started": "2026-12-24T14:07:45+00:00",
+    }
+    (tmp_path / "table1.json").write_text(json.dumps(more))
+    report.build_report(tmp_path, tmp_path / "out")
+    md = (tmp_path / "out" / "report.md").read_text()
+    table = md.split("## Table 1")[1].split("## Table 2")[0]
+    row = next(line for line in table.splitlines() if "(table1.json)" in line)
+    assert row.startswith("| efficient_dcp | here: table1, 400 pairs (table1.json) |") and "1.3x" in row  # 2.86 / 2.196
+    assert "| efficient_dcp | here: table1_1024 |" in table and "2026-12-24T14:07:45" in table
+    assert "table1: rows" not in md  # shown in table 1, not again under everything else
