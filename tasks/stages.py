@@ -141,7 +141,7 @@ def load_pair_task(ref: PairRef, spec: RunSpec, pair_name: str = "") -> PairData
     except ValueError as e:  # names "source" or "target"
         raise BadScan(f"{ref.pair_id}: {e}") from None
     # The target's range image, once: the coarse task tests poses against it and the fuse task the final pose, each
-    # on its own copy of the pair, and each built it again (0.15 s a pair at 200k points).
+    # on its own copy of the pair, and each built it again (0.14 s a build at 200k points).
     build_views(pair.prepared, config_for(spec).coarse.visibility)
     return pair
 

@@ -208,9 +208,9 @@ def two_view_consistency(
     """The fraction of the source scan that this pose puts on the generated part's surface (within tol_mm) or where
     the target's sensor could not have seen it (behind its nearest return by more than depth_spacings point
     spacings, or off its image). 1.0: the two scans are as consistent with the part under this pose as under the
-    truth, so no method given only the two scans, a CAD model's silhouette aside, can tell the two poses apart. A
-    point on a pixel the target's sensor saw through counts as inconsistent, so a pose is called indistinguishable
-    only where it truly is. Needs the target as a raw scan in its sensor frame, as the generator makes it."""
+    truth, so no method given only the two scans can tell the two poses apart. A point on a pixel the target's
+    sensor saw through counts as inconsistent, so a pose is called indistinguishable only where it truly is. Needs
+    the target as a raw scan in its sensor frame, as the generator makes it."""
     from registration.preprocess import point_spacing_mm, random_subset
     from registration.visibility import RangeImage
 
