@@ -19,16 +19,9 @@ import torch
 
 from bench.coarse import _pairs, _row, _timed, network_predict, networks
 from bench.common import machine, now_utc, write_results
-from registration import se3
+from registration.metrics import euler_errors_deg  # table 1's per-pair errors, as `_row` averages them
 
 METHODS = ("efficient_dcp", "dcp_v2", "efficient_dcp_settled", "dcp_v2_settled")
-
-
-def euler_errors_deg(T_est: list, T_gt: list) -> np.ndarray:
-    """(N, 3) absolute (z, y, x) Euler angle errors, wrapped into [0, 180]: what table 1's RMSE and MAE average."""
-    e = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_est])
-    g = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_gt])
-    return np.abs((e - g + 180.0) % 360.0 - 180.0)
 
 
 def paired_interval(ours: np.ndarray, baseline: np.ndarray, resamples: int = 4000, seed: int = 0) -> dict:

@@ -27,6 +27,13 @@ def _wrap_deg(a: np.ndarray) -> np.ndarray:
     return (a + 180.0) % 360.0 - 180.0
 
 
+def euler_errors_deg(T_est: Sequence[np.ndarray], T_gt: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, 3) absolute (z, y, x) Euler angle errors in degrees, wrapped into [0, 180]: what table 1 averages."""
+    e_est = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_est])
+    e_gt = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_gt])
+    return np.abs(_wrap_deg(e_est - e_gt))
+
+
 def euler_table_metrics(T_est: Sequence[np.ndarray], T_gt: Sequence[np.ndarray]) -> dict[str, float]:
     """Table 1 metrics as DCP computes them: over all (z, y, x) Euler components and all t components.
 
@@ -34,9 +41,7 @@ def euler_table_metrics(T_est: Sequence[np.ndarray], T_gt: Sequence[np.ndarray])
     """
     if len(T_est) != len(T_gt) or len(T_est) == 0:
         raise ValueError("need the same non-zero number of estimated and ground-truth transforms")
-    e_est = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_est])
-    e_gt = np.array([se3.euler_zyx_from_matrix(T[:3, :3]) for T in T_gt])
-    d_r = _wrap_deg(e_est - e_gt)
+    d_r = euler_errors_deg(T_est, T_gt)
     d_t = np.array([T[:3, 3] for T in T_est]) - np.array([T[:3, 3] for T in T_gt])
     mse_r, mse_t = float(np.mean(d_r**2)), float(np.mean(d_t**2))
     return {
