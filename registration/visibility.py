@@ -50,7 +50,7 @@ class VisibilityConfig(Config):
     enabled: bool = Field(
         True, description="the target is a raw scan in its sensor frame (scanner at the origin, as scans come off it)"
     )
-    max_violation: float = Field(0.003, ge=0, le=1, description="a pose putting more of the source there is ruled out")
+    max_violation: float = Field(0.002, ge=0, le=1, description="a pose putting more of the source there is ruled out")
     incidence_deg: float = Field(60.0, gt=0, le=90, description="only surfaces faced within this angle are tested")
     depth_spacings: float = Field(3.0, gt=0, description="free space starts this far in front of the target (spacings)")
     pixel_spacings: float = Field(1.5, gt=0, description="range-image pixel (target point spacings at the part)")
@@ -114,6 +114,7 @@ class RangeImage:
         self.shape = (int(ij[:, 0].max()) + 3, int(ij[:, 1].max()) + 3)
         img = np.full(self.shape, np.inf)
         np.minimum.at(img, (ij[:, 0], ij[:, 1]), ranges)
+        self.has_return = np.isfinite(img)
         # The nearest range of each 3x3 neighbourhood: closes the gaps between beams, and a point just off a pixel
         # that a surface covers compares against that surface.
         pad = np.pad(img, 1, constant_values=np.inf)
@@ -197,9 +198,12 @@ class RangeImage:
         hit = np.isfinite(r_target)
         in_row = (j >= self.row_lo[i]) & (j <= self.row_hi[i])
         inside = in_image & in_row & (i >= self.col_lo[j]) & (i <= self.col_hi[j])
+        # Free space only where the pixel has a return of its own: the 3x3 fill also reaches into a hole's rim (a
+        # fixture cropped out), where the returns beside it may be of a farther surface the part's own one hid.
+        own = self.has_return[i, j]
         count = max(len(q), 1)
         return Violations(
-            free_space=float(np.sum(facing & hit & (rq < r_target - depth_tol_mm)) / count),
+            free_space=float(np.sum(facing & hit & own & (rq < r_target - depth_tol_mm)) / count),
             background=float(np.sum(facing & inside & ~hit) / count),
             outside=float(np.sum(facing & ~in_image & (depth > 0)) / count),
         )
