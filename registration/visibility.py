@@ -9,7 +9,8 @@ source in such places; the truth puts next to none there (at most 0.05 % on 128 
 
 Surfaces the target's sensor would see at grazing incidence take no part: a scanner loses those returns (a thin wall
 seen edge-on), so its free space behind them is not evidence. Holes inside the part's outline are no evidence either
-(a fixture cropped out, a shiny patch): only free space and what lies beyond the silhouette rule a pose out.
+(a fixture cropped out, a shiny patch): only free space and what lies beyond the silhouette rule a pose out, and
+free space only where the pixel has a return of its own (a hole's rim may border a farther surface).
 
 Where the source is a raw scan too (`VisibilityConfig.source_is_scan`), the target is tested the same way against
 the source's range image, and the larger of the two fractions rules.
@@ -45,8 +46,9 @@ class VisibilityConfig(Config):
     """The visibility test of a pose against the target's range image."""
 
     # On 128 table 4 pairs the truth put at most 0.05 % of the source where the target's sensor rules it out
-    # (surfaces faced within 60 deg), 0.21 % on 10 pairs with 3 regions a view cropped out (fixtures); the
-    # near-symmetric wrong poses that out-scored it by dense fitness 0.5-3.4 %.
+    # (surfaces faced within 60 deg); the near-symmetric wrong poses that out-scored it by dense fitness 0.5-3.4 %.
+    # Free space on own-return pixels only: the truth at most 0.16 % on 60 pairs with 3 regions a view cropped out
+    # (fixtures), 0.01 % on 120 bench so3 pairs; every finalist over 10 deg off that 0.3 % ruled out before, 0.2 % does.
     enabled: bool = Field(
         True, description="the target is a raw scan in its sensor frame (scanner at the origin, as scans come off it)"
     )

@@ -78,6 +78,24 @@ def test_holes_in_the_target_do_not_rule_the_truth_out():
     assert v.total < LIMIT
 
 
+def test_a_hole_beside_a_farther_surface_does_not_rule_the_truth_out():
+    # A gearbox housing with a hole cropped at a step: the 3x3 fill gives the hole's rim pixels the returns of the
+    # farther surface beside it, and the truth's points of the cropped near surface lie in front of those (0.40 % of
+    # the sample when they counted, over the limit). Free space counts only on pixels with a return of their own.
+    from registration.preprocess import prepare
+    from registration.visibility import pose_violation, scan_view
+
+    p = make_pair(70_012, n_points=60_000, noise_mm=0.1, scanner=ScannerConfig(erasure_regions=3))
+    prepared = prepare(p.source, p.target, None)
+    config = VisibilityConfig()
+    image, sample, _ = scan_view(prepared, config)
+    q = se3.apply(p.T_target_source, sample)
+    _, _, i, j, r_target = image._lookup(q)
+    in_front = np.linalg.norm(q, axis=1) < r_target - config.depth_spacings * prepared.spacing_mm
+    assert (in_front & ~image.has_return[i, j]).mean() > LIMIT, "the rim's filled pixels are there"
+    assert pose_violation(prepared, p.T_target_source, config) < LIMIT
+
+
 def test_a_source_turned_about_its_sensor_stays_a_raw_scan():
     # make_pair(pivot="sensor"): view B in its own sensor frame, turned about that sensor. The sensor stays at the
     # source's origin, so the truth's translation is where B's sensor sits in A's frame, and both sensors see the
