@@ -279,6 +279,9 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
+# Issue 5's table 1 targets for Efficient DCP alone: the paper's RMSE(R) and MAE(R), degrees.
+PAPER_RMSE_R_DEG, PAPER_MAE_R_DEG = 2.2, 1.35
+
 # `_dcp_head` = the same weights through DCP's own head (every soft match, equal weights): the robust head's gain.
 # `_settled` = three passes, the first pass's pose where the third still turned it by more than 2 deg
 # (`SETTLED_PASSES`, chosen on the validation split).
@@ -427,12 +430,12 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "efficient_rmse_r_dcp_head_over_robust_head": get("efficient_dcp_dcp_head", "table1", "rmse_r")
         / get("efficient_dcp", "table1", "rmse_r"),
         "efficient_mae_r_deg": get("efficient_dcp", "table1", "mae_r"),
-        "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= 2.2,
+        "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= PAPER_RMSE_R_DEG,
         "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "table1", "rmse_r"),
         "efficient_settled_mae_r_deg": get("efficient_dcp_settled", "table1", "mae_r"),
         "rmse_r_dcp_v2_settled_over_efficient_settled": get("dcp_v2_settled", "table1", "rmse_r")
         / get("efficient_dcp_settled", "table1", "rmse_r"),
-        "efficient_mae_r_target_met": get("efficient_dcp", "table1", "mae_r") <= 1.35,
+        "efficient_mae_r_target_met": get("efficient_dcp", "table1", "mae_r") <= PAPER_MAE_R_DEG,
         "attention_memory_dot_over_efficient_4096_width512": mem("attention", "dot", 4096, 512)
         / max(mem("attention", "efficient", 4096, 512), 1e-3),
         "attention_time_dot_over_efficient_4096_width512": next(

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.coarse import _pairs, _row, _timed, network_predict, networks
+from bench.coarse import PAPER_MAE_R_DEG, PAPER_RMSE_R_DEG, _pairs, _row, _timed, network_predict, networks
 from bench.common import machine, now_utc, write_results
 from registration.metrics import euler_errors_deg  # table 1's per-pair errors, as `_row` averages them
 
@@ -81,8 +81,8 @@ def run(quick: bool, out: Path, progress=None, pairs: int | None = None) -> dict
         "efficient_mae_r_deg": get("efficient_dcp", "mae_r"),
         "dcp_v2_rmse_r_deg": get("dcp_v2", "rmse_r"),
         "dcp_v2_mae_r_deg": get("dcp_v2", "mae_r"),
-        "efficient_rmse_r_target_met": get("efficient_dcp", "rmse_r") <= 2.2,
-        "efficient_mae_r_target_met": get("efficient_dcp", "mae_r") <= 1.35,
+        "efficient_rmse_r_target_met": get("efficient_dcp", "rmse_r") <= PAPER_RMSE_R_DEG,
+        "efficient_mae_r_target_met": get("efficient_dcp", "mae_r") <= PAPER_MAE_R_DEG,
         "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "rmse_r"),
         "efficient_settled_mae_r_deg": get("efficient_dcp_settled", "mae_r"),
         # bench coarse's 50 pairs, from the same poses: how far they sit from the whole sample

@@ -47,7 +47,7 @@ def euler_table_metrics(T_est: Sequence[np.ndarray], T_gt: Sequence[np.ndarray])
     return {
         "mse_r": mse_r,
         "rmse_r": float(np.sqrt(mse_r)),
-        "mae_r": float(np.mean(np.abs(d_r))),
+        "mae_r": float(np.mean(d_r)),  # euler_errors_deg are absolute already
         "mse_t": mse_t,
         "rmse_t": float(np.sqrt(mse_t)),
         "mae_t": float(np.mean(np.abs(d_t))),
