@@ -29,7 +29,9 @@ from registration.coarse.attention import ATTENTIONS
 from registration.coarse.model import (
     BASELINE_NAME,
     DCP_HEAD,
+    NO_CONSENSUS,
     SETTLED_PASSES,
+    ConsensusConfig,
     HeadConfig,
     load_coarse_model,
     shipped_weights_path,
@@ -282,7 +284,8 @@ def _timed(fn):
 # Issue 5's table 1 targets for Efficient DCP alone: the paper's RMSE(R) and MAE(R), degrees.
 PAPER_RMSE_R_DEG, PAPER_MAE_R_DEG = 2.2, 1.35
 
-# `_dcp_head` = the same weights through DCP's own head (every soft match, equal weights): the robust head's gain.
+# `_dcp_head` = the same weights through DCP's own head (every soft match, equal weights); `_robust_head` = the
+# robust head's fit without the consensus of the pointer's matches (`ConsensusConfig`): each head's gain.
 # `_settled` = three passes, the first pass's pose where the third still turned it by more than 2 deg
 # (`SETTLED_PASSES`, chosen on the validation split).
 NETWORKS = (
@@ -294,6 +297,8 @@ NETWORKS = (
     "dcp_v2_settled",
     "efficient_dcp_dcp_head",
     "dcp_v2_dcp_head",
+    "efficient_dcp_robust_head",
+    "dcp_v2_robust_head",
 )
 
 
@@ -301,19 +306,20 @@ def networks() -> dict:
     """The network rows' models by method name: the shipped Efficient DCP and its DCP-v2 baseline."""
     weights = shipped_weights_path().parent
     models = {"efficient_dcp": load_coarse_model(), "dcp_v2": load_coarse_model(weights / BASELINE_NAME)}
-    models["efficient_dcp_2pass"] = models["efficient_dcp_settled"] = models["efficient_dcp"]
-    models["dcp_v2_2pass"] = models["dcp_v2_settled"] = models["dcp_v2_dcp_head"] = models["dcp_v2"]
-    models["efficient_dcp_dcp_head"] = models["efficient_dcp"]
+    for suffix in ("_2pass", "_settled", "_dcp_head", "_robust_head"):
+        models["efficient_dcp" + suffix], models["dcp_v2" + suffix] = models["efficient_dcp"], models["dcp_v2"]
     return models
 
 
 def network_predict(method: str, models: dict, pair) -> np.ndarray:
-    """A network row's pose: one pass, `_2pass` (run again on its own output), `_settled`, or `_dcp_head`."""
+    """A network row's pose: one pass, `_2pass` (run again on its own output), `_settled`, `_dcp_head` or
+    `_robust_head` (the last two without the consensus)."""
     passes = {"iterations": 2 if method.endswith("_2pass") else 1}
     if method.endswith("_settled"):
         passes = SETTLED_PASSES
     head = DCP_HEAD if method.endswith("_dcp_head") else HeadConfig()
-    return models[method].predict(pair.source, pair.target, head=head, **passes)
+    consensus = NO_CONSENSUS if method.endswith(("_dcp_head", "_robust_head")) else ConsensusConfig()
+    return models[method].predict(pair.source, pair.target, head=head, consensus=consensus, **passes)
 
 
 def table_rows(condition: str, pairs: list, models: dict, methods: list[str], n_slow: int, progress=None) -> list[dict]:
@@ -429,6 +435,10 @@ def run(quick: bool, out: Path, progress=None, so3_pairs: int | None = None) -> 
         "efficient_rmse_r_deg": get("efficient_dcp", "table1", "rmse_r"),
         "efficient_rmse_r_dcp_head_over_robust_head": get("efficient_dcp_dcp_head", "table1", "rmse_r")
         / get("efficient_dcp", "table1", "rmse_r"),
+        "efficient_rmse_r_robust_head_over_consensus": get("efficient_dcp_robust_head", "table1", "rmse_r")
+        / get("efficient_dcp", "table1", "rmse_r"),
+        "efficient_mae_r_robust_head_over_consensus": get("efficient_dcp_robust_head", "table1", "mae_r")
+        / get("efficient_dcp", "table1", "mae_r"),
         "efficient_mae_r_deg": get("efficient_dcp", "table1", "mae_r"),
         "efficient_rmse_r_target_met": get("efficient_dcp", "table1", "rmse_r") <= PAPER_RMSE_R_DEG,
         "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "table1", "rmse_r"),

@@ -21,7 +21,15 @@ from bench.coarse import PAPER_MAE_R_DEG, PAPER_RMSE_R_DEG, _pairs, _row, _timed
 from bench.common import machine, now_utc, write_results
 from registration.metrics import euler_errors_deg  # table 1's per-pair errors, as `_row` averages them
 
-METHODS = ("efficient_dcp", "dcp_v2", "efficient_dcp_settled", "dcp_v2_settled")
+# `_robust_head`: the robust head's fit without the consensus of the pointer's matches, to read what that adds.
+METHODS = (
+    "efficient_dcp",
+    "dcp_v2",
+    "efficient_dcp_settled",
+    "dcp_v2_settled",
+    "efficient_dcp_robust_head",
+    "dcp_v2_robust_head",
+)
 
 
 def paired_interval(ours: np.ndarray, baseline: np.ndarray, resamples: int = 4000, seed: int = 0) -> dict:
@@ -85,6 +93,8 @@ def run(quick: bool, out: Path, progress=None, pairs: int | None = None) -> dict
         "efficient_mae_r_target_met": get("efficient_dcp", "mae_r") <= PAPER_MAE_R_DEG,
         "efficient_settled_rmse_r_deg": get("efficient_dcp_settled", "rmse_r"),
         "efficient_settled_mae_r_deg": get("efficient_dcp_settled", "mae_r"),
+        "efficient_robust_head_rmse_r_deg": get("efficient_dcp_robust_head", "rmse_r"),
+        "efficient_robust_head_mae_r_deg": get("efficient_dcp_robust_head", "mae_r"),
         # bench coarse's 50 pairs, from the same poses: how far they sit from the whole sample
         f"efficient_rmse_r_deg_first_{first}": float(np.sqrt(np.mean(errors["efficient_dcp"][:first] ** 2))),
         f"efficient_mae_r_deg_first_{first}": float(np.mean(errors["efficient_dcp"][:first])),

@@ -8,8 +8,11 @@ from registration import metrics, se3
 from registration.coarse import EfficientDCP, NetConfig, dot_product_attention, efficient_attention, load_coarse_model
 from registration.coarse.model import (
     DCP_HEAD,
+    NO_CONSENSUS,
     SETTLED_PASSES,
+    ConsensusConfig,
     HeadConfig,
+    consensus_pose,
     denormalise_T,
     normalise_pair,
     normalise_T,
@@ -90,6 +93,32 @@ def test_the_robust_head_ignores_unconfident_and_outlying_matches():
     # DCP's head is the plain fit: keep all, no re-weighting.
     R_dcp, _ = robust_procrustes(*args, DCP_HEAD)
     assert torch.allclose(R_dcp, R_plain, atol=1e-9)
+
+
+def test_the_consensus_finds_the_turn_most_matches_agree_on_where_the_heads_fit_lands_between():
+    # A near-symmetric part: every source point's pointer splits 0.6 / 0.4 between its true partner and where a turn
+    # of 25 deg about the axis would take it. The head's fit of the soft means lands between the two.
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.6, 0.6, size=(300, 3))
+    R_gt = se3.rotation_about_axis(np.array([0.2, 1.0, 0.1]), 35.0)
+    R_turn = se3.rotation_about_axis(R_gt @ np.array([0.0, 0.0, 1.0]), 25.0) @ R_gt
+    t_gt = np.array([0.05, -0.1, 0.02])
+    y = np.concatenate([x @ R_gt.T + t_gt, x @ R_turn.T + t_gt])
+    scores = np.zeros((300, 600))
+    scores[np.arange(300), np.arange(300)] = 0.6
+    scores[np.arange(300), 300 + np.arange(300)] = 0.4
+    src, tgt, P = torch.tensor(x), torch.tensor(y), torch.tensor(scores)
+    R_head, t_head = robust_procrustes(src[None], (P @ tgt)[None], P.max(dim=-1).values[None], HeadConfig())
+    R, t = consensus_pose(src, tgt, P, R_head[0], t_head[0], ConsensusConfig(), np.random.default_rng(0))
+
+    def err(R_):
+        return metrics.rotation_error_deg(se3.make_T(R_.numpy(), np.zeros(3)), se3.make_T(R_gt, np.zeros(3)))
+
+    assert err(R_head[0]) > 5.0 and err(R) < 1e-6, (err(R_head[0]), err(R))
+    assert np.abs(t.numpy() - t_gt).max() < 1e-9
+    # Off, it is the head's pose untouched.
+    R_off, _ = consensus_pose(src, tgt, P, R_head[0], t_head[0], NO_CONSENSUS, np.random.default_rng(0))
+    assert torch.equal(R_off, R_head[0])
 
 
 def test_procrustes_backward_is_finite_on_degenerate_correspondences():
@@ -219,23 +248,27 @@ def test_shipped_weights_load_and_beat_identity_on_generated_pairs():
     assert np.mean(err_net) < 0.5 * np.mean(err_id), (err_net, err_id)
 
 
-def test_the_robust_head_beats_dcps_head_with_the_shipped_weights():
+def test_the_robust_head_beats_dcps_head_and_the_consensus_beats_both_with_the_shipped_weights():
     from registration.synthetic import make_pair
 
     model = load_coarse_model()
-    err = {"dcp": [], "robust": []}
+    err = {"dcp": [], "robust": [], "consensus": []}
     for seed in range(8):  # validation split pairs, like the ones the head's parameters were chosen on
         pair = make_pair(2_000_600 + seed, n_points=3000, noise_mm=0.1, rotation="per_axis")
         for name, head in (("dcp", DCP_HEAD), ("robust", HeadConfig())):
-            T = model.predict(pair.source, pair.target, head=head)
+            T = model.predict(pair.source, pair.target, head=head, consensus=NO_CONSENSUS)
             err[name].append(metrics.rotation_error_deg(T, pair.T_target_source))
+        T = model.predict(pair.source, pair.target)
+        err["consensus"].append(metrics.rotation_error_deg(T, pair.T_target_source))
     assert np.mean(err["robust"]) < 0.85 * np.mean(err["dcp"]), err
+    assert np.median(err["consensus"]) < 0.85 * np.median(err["robust"]), err
 
 
 def test_passes_that_do_not_settle_fall_back_to_the_first():
     # Two of the validation pairs the threshold was chosen on (drawn as bench coarse's table 1 pairs): on a pump body
-    # the passes walk about its bore (v4 weights: 3.8, 13.9, 21.7 deg off; v3: 4.9, 27, 60); on a bracket they settle
-    # (6.2 -> 0.3 deg off after three).
+    # the passes walk about its bore (v4 weights: 3.8, 13.9, 21.7 deg off; v3: 4.9, 27, 60; v6 with the consensus:
+    # 2.6 -> 12.2 after three); on a bracket they settle (6.2 -> 0.3 deg off after three; with the consensus 1.4 ->
+    # 1.0).
     from registration.synthetic import make_pair
 
     model = load_coarse_model()
@@ -246,10 +279,10 @@ def test_passes_that_do_not_settle_fall_back_to_the_first():
         settled = model.predict(p.source, p.target, **SETTLED_PASSES)
         err = {k: metrics.rotation_error_deg(T, p.T_target_source) for k, T in (("1", one), ("3", three))}
         if family == "pump_body":
-            assert err["3"] > 15.0 and err["1"] < 10.0, err
+            assert err["3"] > 10.0 and err["1"] < 5.0, err
             np.testing.assert_allclose(settled, one)
         else:
-            assert err["3"] < 2.0 < err["1"], err
+            assert err["3"] < min(2.0, err["1"]), err
             np.testing.assert_allclose(settled, three)
 
 

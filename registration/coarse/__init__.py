@@ -4,7 +4,9 @@ from registration.coarse.attention import dot_product_attention, efficient_atten
 from registration.coarse.fallback import FallbackConfig, global_register
 from registration.coarse.model import (
     DCP_HEAD,
+    NO_CONSENSUS,
     CoarseModel,
+    ConsensusConfig,
     EfficientDCP,
     HeadConfig,
     NetConfig,
@@ -19,6 +21,8 @@ __all__ = [
     "coarse_align",
     "global_register",
     "CoarseModel",
+    "ConsensusConfig",
+    "NO_CONSENSUS",
     "DCP_HEAD",
     "HeadConfig",
     "EfficientDCP",

@@ -242,6 +242,68 @@ def robust_procrustes(src: torch.Tensor, corr: torch.Tensor, confidence: torch.T
     return R, t
 
 
+class ConsensusConfig(Config):
+    """The pose most of the network's matches agree on, where the robust head fits their weighted mean.
+
+    On a part that is near-symmetric about an axis (a pump body about its bore) the pointer spreads a source point's
+    weight over the places a turn would take it; the robust head's fit averages them and lands between the turns.
+    Here each source point offers its `matches` highest pointer entries, the most confident `keep` of those are
+    sampled three at a time (by weight), and the fit whose inliers carry the most pointer weight wins, refitted on
+    its inliers. It reads nothing but the network's own output, so table 1's "network alone" rows keep their sense.
+
+    Chosen on the 100 validation pairs of the v6 weights (table 1 protocol, one pass; RMSE / MAE of R, deg):
+    robust head 3.64 / 1.76; 1 match a point 3.38 / 1.22; 2 matches 3.04 / 1.06 (3: 3.28 / 1.21; 4: 3.55 / 1.33);
+    inlier 0.04 3.12 / 1.09, 0.08 3.38 / 1.40; keep 0.3 3.07 / 1.08, 0.7 3.31 / 1.22; 1,000 trials as 400.
+    On the pairs still off (all pump bodies) the truth carries less inlier weight than the pose chosen: no head
+    mends those, only better matches.
+    """
+
+    trials: int = Field(1000, ge=0, description="three-match samples drawn; 0 = the robust head's pose as it is")
+    matches: int = Field(2, ge=1, description="candidate matches a source point offers: its top pointer entries")
+    keep: float = Field(0.5, gt=0, le=1, description="fraction of the candidate matches sampled, by pointer weight")
+    inlier: float = Field(0.05, gt=0, description="inlier distance, in the unit sphere the clouds are scaled into")
+    refine: int = Field(3, ge=0, description="refits on the winning pose's inliers")
+
+
+NO_CONSENSUS = ConsensusConfig(trials=0)
+
+
+def consensus_pose(
+    src: torch.Tensor, tgt: torch.Tensor, scores: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+    cfg: ConsensusConfig, rng: np.random.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """src (N, 3), tgt (M, 3), scores (N, M) of one pair and the head's R (3, 3), t (3,) -> the consensus R, t."""
+    if cfg.trials == 0:
+        return R, t
+    src, tgt, scores = src.double(), tgt.double(), scores.double()
+    weight, j = scores.topk(min(cfg.matches, scores.shape[1]), dim=1)
+    a, b, c = src.repeat_interleave(j.shape[1], dim=0), tgt[j.reshape(-1)], weight.reshape(-1)
+    kept = c >= torch.quantile(c, 1.0 - cfg.keep)
+    a, b, c = a[kept], b[kept], c[kept]
+    if len(a) < 3:
+        return R, t
+    p = (c / c.sum()).numpy()
+    triples = rng.choice(len(a), (cfg.trials, 3), p=p)
+    distinct = (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
+    triples = triples[distinct]
+    Rs, ts = procrustes(a[triples], b[triples])
+    Rs, ts = torch.cat([Rs, R.double()[None]]), torch.cat([ts, t.double()[None]])  # the head's pose competes too
+
+    def support(R_, t_):
+        inlier = (a @ R_.transpose(-1, -2) + t_[..., None, :] - b).norm(dim=-1) < cfg.inlier
+        return c * inlier
+
+    best = int(support(Rs, ts).sum(dim=-1).argmax())
+    R_best, t_best = Rs[best], ts[best]
+    for _ in range(cfg.refine):
+        w = support(R_best, t_best)
+        if int((w > 0).sum()) < 3:
+            break
+        R1, t1 = procrustes(a[None], b[None], w[None])
+        R_best, t_best = R1[0], t1[0]
+    return R_best.to(R.dtype), t_best.to(t.dtype)
+
+
 class EfficientDCP(nn.Module):
     """DCP-v2 with a switchable attention kernel; forward(src, tgt) gives R, t (tgt ~ R src + t) and the pointer."""
 
@@ -369,6 +431,7 @@ class CoarseModel:
         T_init: np.ndarray | None = None,
         head: HeadConfig | None = None,
         settle_deg: float | None = None,
+        consensus: ConsensusConfig | None = None,
     ) -> np.ndarray:
         """T_target_source (4x4, mm) from the network; `iterations` > 1 re-runs it on the re-posed source.
 
@@ -380,6 +443,8 @@ class CoarseModel:
         `sampling` None is what the network was trained on (its metadata; random where that names none).
         `T_init` poses the source before the first pass (the network then predicts the rest of the way).
         `head` None is the robust inference head (`HeadConfig()`); `DCP_HEAD` is DCP's own.
+        `consensus` None is `ConsensusConfig()`, the pose most of the pointer's matches agree on; `NO_CONSENSUS` keeps
+        the head's fit as it is.
 
         One torch thread by default: on shared cores two OpenMP threads spin-waiting were measured 30x slower.
         """
@@ -394,8 +459,10 @@ class CoarseModel:
         for k in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
             with torch.no_grad(), torch_threads(threads):
-                R, t, _ = self.net(_as_tensor(s_n), _as_tensor(t_n), head or HeadConfig())
-            T_step = denormalise_T(se3.make_T(R[0].double().numpy(), t[0].double().numpy()), frame)
+                s_t, t_t = _as_tensor(s_n), _as_tensor(t_n)
+                R, t, scores = self.net(s_t, t_t, head or HeadConfig())
+                R, t = consensus_pose(s_t[0].T, t_t[0].T, scores[0], R[0], t[0], consensus or ConsensusConfig(), rng)
+            T_step = denormalise_T(se3.make_T(R.double().numpy(), t.double().numpy()), frame)
             T = se3.compose(T_step, T)
             step_deg = se3.rotation_angle_deg(T_step[:3, :3])
             if k == 0:

@@ -14,7 +14,7 @@ from pydantic import Field
 
 from registration import se3
 from registration.coarse.fallback import FallbackConfig, global_register, pair_voxel_mm
-from registration.coarse.model import CoarseModel, HeadConfig, load_coarse_model
+from registration.coarse.model import CoarseModel, ConsensusConfig, HeadConfig, load_coarse_model
 from registration.config import Config
 from registration.icp import ICPConfig, align_prepared, seen_point_to_plane
 from registration.preprocess import Prepared, estimate_normals, knn_index, nearest, prepare
@@ -33,6 +33,9 @@ class CoarseConfig(Config):
         None, description="how the network's points are drawn; None = as the network was trained (its metadata)"
     )
     head: HeadConfig = Field(default_factory=HeadConfig, description="how the network's pointer becomes a pose")
+    consensus: ConsensusConfig = Field(
+        default_factory=ConsensusConfig, description="the pose most of the pointer's matches agree on (trials 0: off)"
+    )
     torch_threads: int = Field(1, ge=0, description="threads for the network (0 = torch's default); see predict")
     fallback: FallbackConfig = Field(default_factory=FallbackConfig)
     # auto at 0.9: on 80 uniform-SO(3) pairs the same 5 failures as always (at 0.8: 7), RANSAC ran on 59 of them
@@ -676,7 +679,7 @@ def coarse_align(
     def network(iterations: int, T_init: np.ndarray | None = None) -> np.ndarray:
         return model.predict(source, target, n_points=config.n_points, iterations=iterations,
                              sampling=config.sampling, threads=config.torch_threads, T_init=T_init,
-                             head=config.head)  # fmt: skip
+                             head=config.head, consensus=config.consensus)  # fmt: skip
 
     if config.use_network:
         model = model or load_coarse_model(config.model_path)
