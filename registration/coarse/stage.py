@@ -505,6 +505,13 @@ def _decide(
             keys = ("fine_fitness", "fine_rmse_mm", "fine_T_target_source", "dense_fitness")
             for h in members:
                 h.update({k: done[k] for k in keys})
+                # The sensor's word belongs to the pose it was read at: a member re-scored by an earlier decision
+                # can carry the violation of another fine pose. Kept, on bench so3's 200k-point manifold 122 the
+                # truth (0.05 deg, 0.1 mm off) read 2.0 % from a slid pose of its group and lost to a 180 deg flip.
+                if "visibility_violation" in done:
+                    h["visibility_violation"] = done["visibility_violation"]
+                else:
+                    h.pop("visibility_violation", None)
         timings["fine_rescore_runs"] = timings.get("fine_rescore_runs", 0) + runs
         timings["fine_rescore"] = timings.get("fine_rescore", 0.0) + time.perf_counter() - t
         rescored = [h for h in finalists if "dense_fitness" in h]
