@@ -435,3 +435,23 @@ def test_quarter_turns_are_the_24_proper_rotations_of_the_cube():
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
         assert np.isclose(np.linalg.det(R), 1.0)
     assert len({tuple(np.round(R, 6).ravel()) for R in turns}) == 24
+
+
+def test_every_finalist_carries_the_violation_of_its_own_fine_pose():
+    # `bench so3`'s 200k-point pair 122 (a manifold). The rescues decide more than once, and hypotheses re-scored
+    # earlier join groups whose fine pose another member carries. The truth's group once kept a violation read at a
+    # slid pose (2.0 %, against 0.0 at its own 0.05 deg / 0.1 mm pose): all ruled out, a 180 deg flip (1.7 %) won.
+    from bench.coarse import so3_pair
+    from registration.preprocess import prepare
+    from registration.visibility import pose_violation
+
+    p = so3_pair(122, light=True)
+    r = coarse_align(p.source, p.target, CoarseConfig())
+    assert metrics.rotation_error_deg(r.T_target_source, p.T_target_source) < 1.0
+    assert r.extra["visibility_violation"] <= LIMIT
+    prepared = prepare(p.source, p.target, None)
+    scored = [h for h in r.extra["hypotheses"] if "visibility_violation" in h and "fine_T_target_source" in h]
+    assert len(scored) >= 2
+    for h in scored:
+        read = pose_violation(prepared, se3.from_list(h["fine_T_target_source"]), VisibilityConfig())
+        assert h["visibility_violation"] == pytest.approx(read, abs=1e-9), h["name"]
