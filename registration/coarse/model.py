@@ -286,6 +286,8 @@ def consensus_pose(
     triples = rng.choice(len(a), (cfg.trials, 3), p=p)
     distinct = (triples[:, 0] != triples[:, 1]) & (triples[:, 1] != triples[:, 2]) & (triples[:, 0] != triples[:, 2])
     triples = triples[distinct]
+    if len(triples) == 0:  # three matches, one carrying nearly all the weight: nothing to sample
+        return R, t
     Rs, ts = procrustes(a[triples], b[triples])
     Rs, ts = torch.cat([Rs, R.double()[None]]), torch.cat([ts, t.double()[None]])  # the head's pose competes too
 
