@@ -19,7 +19,8 @@ import torch
 
 from bench.coarse import PAPER_MAE_R_DEG, PAPER_RMSE_R_DEG, _pairs, _row, _timed, network_predict, networks
 from bench.common import machine, now_utc, write_results
-from registration.metrics import euler_errors_deg  # table 1's per-pair errors, as `_row` averages them
+from registration.metrics import euler_errors_deg, residual_rmse_mm, rotation_error_deg
+from registration.pipeline import point_spacing_mm  # the median nearest-neighbour distance: sparse inputs too
 
 # `_robust_head`: the robust head's fit without the consensus of the pointer's matches, to read what that adds.
 METHODS = (
@@ -52,6 +53,46 @@ def paired_interval(ours: np.ndarray, baseline: np.ndarray, resamples: int = 400
         out[f"{name}_reading"] = "ours better" if lo > 0 else "baseline better" if hi < 0 else "cannot tell"
     out["pairs_ours_closer"] = int(np.sum(ours.max(axis=1) < baseline.max(axis=1)))
     return out
+
+
+# Inlier distance of the misses' fit, in point spacings of the cloud they are fitted to (a right pose leaves most
+# source points of the overlap within about a spacing of the target; the noise is 0.1 mm).
+FIT_GATE_SPACINGS = 1.5
+FIT_MARGIN = 0.02  # a pose fits better when this much more of the source lands within the gate
+
+
+def miss_fits(method: str, model, pairs: list, poses: list, errors: np.ndarray) -> dict:
+    """Whether a network's misses (>= 10 deg) are its matching or the points it is given.
+
+    Each miss's pose and the truth are fitted (the fraction of source points within FIT_GATE_SPACINGS of a target
+    point) on the network's own input (its subsampled points, drawn as `predict` drew them) and on the whole clouds.
+    Where the truth fits the input better the information was there and the matches missed it;
+    `rmse_r_if_those_matched` is the RMSE(R) with those misses at the median pair's error: what better matches on the
+    same points would buy. Where the miss fits as well, only more points (or a prior) could tell."""
+    misses = []
+    for k, (p, T) in enumerate(zip(pairs, poses, strict=True)):
+        rot = rotation_error_deg(T, p.T_target_source)
+        if rot < 10.0:
+            continue
+        fits = {}
+        for where, (src, tgt) in (("input", model.inputs(p.source, p.target)), ("cloud", (p.source, p.target))):
+            gate = FIT_GATE_SPACINGS * point_spacing_mm(tgt)
+            for name, pose in (("truth", p.T_target_source), ("network", T)):
+                fits[f"{where}_fitness_{name}"] = round(residual_rmse_mm(src, tgt, pose, gate)[1], 4)
+        misses.append({"pair": k, "family": p.family, "rot_err_deg": rot, **fits})
+    informed = [m["pair"] for m in misses if m["input_fitness_truth"] > m["input_fitness_network"] + FIT_MARGIN]
+    matched = errors.copy()
+    matched[informed] = np.median(errors, axis=0)
+    return {
+        "method": method,
+        "misses": len(misses),
+        "truth_fits_input_better": len(informed),
+        "truth_fits_cloud_better": sum(
+            m["cloud_fitness_truth"] > m["cloud_fitness_network"] + FIT_MARGIN for m in misses
+        ),
+        "rmse_r_if_those_matched": float(np.sqrt(np.mean(matched**2))),
+        "per_miss": misses,
+    }
 
 
 def run(quick: bool, out: Path, progress=None, pairs: int | None = None) -> dict:
@@ -100,6 +141,7 @@ def run(quick: bool, out: Path, progress=None, pairs: int | None = None) -> dict
         f"efficient_mae_r_deg_first_{first}": float(np.mean(errors["efficient_dcp"][:first])),
         "one_pass": paired_interval(errors["efficient_dcp"], errors["dcp_v2"]),
         "settled": paired_interval(errors["efficient_dcp_settled"], errors["dcp_v2_settled"]),
+        "miss_fits": [miss_fits(m, models[m], test_pairs, poses[m], errors[m]) for m in ("efficient_dcp", "dcp_v2")],
     }
     result = {
         "bench": "table1",

@@ -47,3 +47,22 @@ def test_the_run_writes_four_network_rows_and_both_readings(tmp_path):
     for kind in ("one_pass", "settled"):
         assert r[kind]["rmse_r_reading"] in ("ours better", "baseline better", "cannot tell")
     assert back["models"]["efficient_dcp"].startswith("edcp") and result["protocol"]["pairs"] == 3
+
+
+def test_a_miss_the_network_inputs_could_have_told_is_counted_and_its_matched_rmse_read():
+    from registration.coarse import load_coarse_model
+
+    pairs = _pairs(3, "per_axis", 2000, 0, light=True)
+    turn = se3.make_T(se3.rotation_about_axis([0.0, 0.0, 1.0], 30.0), None)
+    c = pairs[2].target.mean(axis=0)
+    turned = se3.make_T(None, c) @ turn @ se3.make_T(None, -c) @ pairs[2].T_target_source
+    poses = [pairs[0].T_target_source, pairs[1].T_target_source, turned]
+    errors = table1.euler_errors_deg(poses, [p.T_target_source for p in pairs])
+    fits = table1.miss_fits("efficient_dcp", load_coarse_model(), pairs, poses, errors)
+    assert fits["misses"] == 1 and fits["per_miss"][0]["pair"] == 2
+    miss = fits["per_miss"][0]
+    # 30 deg about the target's centroid: the truth lands far more of the source on the target, sparse or dense.
+    assert miss["input_fitness_truth"] > miss["input_fitness_network"] + 0.1
+    assert miss["cloud_fitness_truth"] > miss["cloud_fitness_network"] + 0.1
+    assert fits["truth_fits_input_better"] == 1 and fits["truth_fits_cloud_better"] == 1
+    assert fits["rmse_r_if_those_matched"] < 1e-6 < np.sqrt(np.mean(errors**2))  # the median pair is exact here

@@ -420,6 +420,22 @@ class CoarseModel:
         """How the network's points were drawn in training (weights before v6 record none: random)."""
         return self.metadata.get("sampling", "random")
 
+    def inputs(
+        self,
+        source: np.ndarray,
+        target: np.ndarray,
+        n_points: int | None = None,
+        sampling: str | None = None,
+        rng: np.random.Generator | int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The points `predict` gives the network (mm): `n_points` of each cloud (None: as trained), drawn by
+        `sampling` (None: as trained) from `rng` (a seed: predict's `seed`)."""
+        source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
+        n = n_points or int(self.metadata.get("n_points", 1024))
+        sampling = sampling or self.sampling
+        rng = np.random.default_rng(rng)
+        return subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
+
     def predict(
         self,
         source: np.ndarray,
@@ -450,12 +466,9 @@ class CoarseModel:
 
         One torch thread by default: on shared cores two OpenMP threads spin-waiting were measured 30x slower.
         """
-        source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
-        n = n_points or int(self.metadata.get("n_points", 1024))
         centre = centre or self.metadata.get("centre", "per_cloud")
-        sampling = sampling or self.sampling
         rng = np.random.default_rng(seed)
-        src, tgt = subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
+        src, tgt = self.inputs(source, target, n_points, sampling, rng)
         T = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
         T_first, step_deg = T, 0.0
         for k in range(max(1, iterations)):
