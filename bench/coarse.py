@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.common import RECALL_RMSE_MM, RECALL_ROT_DEG, machine, now_utc, wilson_interval, write_results
+from bench.common import BASIN_DEG, RECALL_RMSE_MM, RECALL_ROT_DEG, machine, now_utc, wilson_interval, write_results
 from registration import metrics, se3
 from registration.coarse import CoarseConfig, EfficientDCP, FallbackConfig, NetConfig, coarse_align, global_register
 from registration.coarse.attention import ATTENTIONS
@@ -139,9 +139,9 @@ def _row(method: str, condition: str, T_est: list, pairs: list, seconds: list, f
         "seconds": float(np.mean(seconds)),
         "pairs": len(pairs),
         "median_rot_err_deg": float(np.median(rot)),
-        "within_10deg": float(np.mean(np.array(rot) < 10.0)),
+        "within_10deg": float(np.mean(np.array(rot) < BASIN_DEG)),
         # What the count says of the true rate: a 99.5 % target needs ~770 pairs without a miss to be proved.
-        "within_10deg_ci95": wilson_interval(int(np.sum(np.array(rot) < 10.0)), len(rot)),
+        "within_10deg_ci95": wilson_interval(int(np.sum(np.array(rot) < BASIN_DEG)), len(rot)),
         # Where the error is: pump bodies turn about their bore with little to tell the turn by.
         "mean_rot_err_deg_by_family": {
             f: float(np.mean([r for r, p in zip(rot, pairs, strict=True) if p.family == f]))
@@ -174,7 +174,7 @@ def _failure_analysis(rot: list, pairs: list, T_est: list, flags: list) -> dict:
 
     misses = []
     for k, (err, pair, T, flag) in enumerate(zip(rot, pairs, T_est, flags, strict=True)):
-        if err < 10.0:
+        if err < BASIN_DEG:
             continue
         fit_est, _ = fine_score(pair.source, pair.target, T)
         fit_gt, _ = fine_score(pair.source, pair.target, pair.T_target_source)
@@ -221,7 +221,7 @@ def _pipeline_on_misses(pairs: list, row: dict, pipeline: tuple) -> dict:
         err = metrics.rotation_error_deg(res.T_target_source, pair.T_target_source)
         outcomes.append({"pair": miss["pair"], "family": pair.family, "rot_err_deg": float(err),
                          "review": res.review, "error": res.error})  # fmt: skip
-    wrong = [o for o in outcomes if o["rot_err_deg"] >= 10.0]
+    wrong = [o for o in outcomes if o["rot_err_deg"] >= BASIN_DEG]
     return {
         "pipeline_within_10deg": 1.0 - len(wrong) / max(len(pairs), 1),
         "pipeline_within_10deg_ci95": wilson_interval(len(pairs) - len(wrong), len(pairs)),

@@ -15,6 +15,8 @@ from storage.clouds import atomic_path
 # Recall: a pair is registered when its rotation and ground-truth point RMSE are both within these.
 RECALL_ROT_DEG = 1.0
 RECALL_RMSE_MM = 1.0
+# The fine stage's basin: a coarse pose within this rotation error is a hit (issue 5's SO(3) target), beyond it a miss.
+BASIN_DEG = 10.0
 
 
 def now_utc() -> str:

@@ -25,7 +25,7 @@ from bench.coarse import (
     _timed,
     so3_pair,
 )
-from bench.common import machine, now_utc, wilson_interval, write_results
+from bench.common import BASIN_DEG, machine, now_utc, wilson_interval, write_results
 from registration import metrics
 from registration.coarse import CoarseConfig, coarse_align
 from registration.coarse.model import load_coarse_model
@@ -77,7 +77,7 @@ def run(
         listed = {"failures_detail": [{"pair": i} for i in range(len(misses))]}
         ends = _pipeline_on_misses(miss_pairs, listed, _pipeline())
     outcomes = [{**o, "pair": m["pair"]} for o, m in zip(ends["pipeline_on_coarse_misses"], misses, strict=True)]
-    within = sum(p["rot_err_deg"] < 10.0 for p in per_pair)
+    within = sum(p["rot_err_deg"] < BASIN_DEG for p in per_pair)
     ci95 = wilson_interval(within, len(per_pair))
     result = {
         "bench": "so3",

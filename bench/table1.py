@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from bench.coarse import PAPER_MAE_R_DEG, PAPER_RMSE_R_DEG, _pairs, _row, _timed, network_predict, networks
-from bench.common import machine, now_utc, write_results
+from bench.common import BASIN_DEG, machine, now_utc, write_results
 from registration.metrics import euler_errors_deg, residual_rmse_mm, rotation_error_deg
 from registration.pipeline import point_spacing_mm  # the median nearest-neighbour distance: sparse inputs too
 
@@ -62,7 +62,7 @@ FIT_MARGIN = 0.02  # a pose fits better when this much more of the source lands 
 
 
 def miss_fits(method: str, model, pairs: list, poses: list, errors: np.ndarray) -> dict:
-    """Whether a network's misses (>= 10 deg) are its matching or the points it is given.
+    """Whether a network's misses (>= BASIN_DEG) are its matching or the points it is given.
 
     Each miss's pose and the truth are fitted (the fraction of source points within FIT_GATE_SPACINGS of a target
     point) on the network's own input (its subsampled points, drawn as `predict` drew them) and on the whole clouds.
@@ -72,7 +72,7 @@ def miss_fits(method: str, model, pairs: list, poses: list, errors: np.ndarray) 
     misses = []
     for k, (p, T) in enumerate(zip(pairs, poses, strict=True)):
         rot = rotation_error_deg(T, p.T_target_source)
-        if rot < 10.0:
+        if rot < BASIN_DEG:
             continue
         fits = {}
         for where, (src, tgt) in (("input", model.inputs(p.source, p.target)), ("cloud", (p.source, p.target))):
