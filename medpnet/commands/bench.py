@@ -1,4 +1,4 @@
-"""`medpnet bench fine|coarse|table1|so3|medpnet|flow`: each writes one JSON file; see bench/<name>.py."""
+"""`medpnet bench fine|coarse|table1|so3|medpnet|flow|days`: each writes one JSON file; see bench/<name>.py."""
 
 from __future__ import annotations
 
@@ -84,6 +84,19 @@ def medpnet(
 def flow(quick: bool = QUICK, out: Path = OUT):
     """Orchestration overhead of the Prefect + Ray flow vs a plain loop, 1 vs 2 Ray workers."""
     _run("flow", quick, out)
+
+
+@bench_app.command("days")
+def days(
+    quick: bool = QUICK,
+    out: Path = OUT,
+    n_days: int = typer.Option(None, "--days", help="Generated production days (default 30; 1 with --quick)."),
+    points: int = typer.Option(
+        None, "--points", help="Points per view (default 20000, as the demo; 8000 with --quick)."
+    ),
+):
+    """Production days as the nightly flow registers them: pairs within 0.1 mm, and every one beyond it flagged?"""
+    _run("days", quick, out, days=n_days, points=points)
 
 
 def register(app: typer.Typer) -> None:
