@@ -59,6 +59,20 @@ def gearbox_pair_the_verifier_slides():
 
 
 @pytest.fixture(scope="session")
+def gearbox_pair_the_rescore_slides():
+    """The held-out production day 2026-11-23 (seed 1): SYN139943-00000, views 2 -> 1, where the finalists' finer
+    re-score slides the robot pose (kept as given by the verification) 6.5 mm along the face."""
+    return demo_gearbox_pair(139_943)
+
+
+@pytest.fixture(scope="session")
+def bracket_pair_a_slide_outfits_at_the_voxel():
+    """The production day 2026-11-23 (seed 0): SYN39943-00002 (a bracket), views 1 -> 0, a small overlap where a pose
+    20 mm along a face out-fits the robot pose at the verifier's voxel but not at a point spacing."""
+    return demo_gearbox_pair(39_943, k=0, part=2)
+
+
+@pytest.fixture(scope="session")
 def pump_pair_whose_prior_verification_turns():
     """The held-out production day 2026-12-03 (seed 2): SYN239953-00001 (a pump body), views 1 -> 0, where the coarse
     verifier's short ICP turns the robot pose (0.05 deg off) 25 deg."""

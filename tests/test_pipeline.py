@@ -87,6 +87,38 @@ def test_a_prior_the_verification_slides_along_a_face_stands_as_given_and_the_pa
     assert res.review is not None and "overlap weakly held" in res.review, res.review
 
 
+def test_a_kept_prior_the_finer_rescore_slides_along_a_face_stands_as_given_there_too(
+    config, models, gearbox_pair_the_rescore_slides
+):
+    # The verification kept this robot pose as given (0.32 mm GT RMS off); the finalists' finer re-score then slid it
+    # 6.5 mm along the overlap's face (dense fitness 0.90 -> 0.79, 5.5 % of the source in the target's free space),
+    # the fine channels followed and the pair ended 5.5 mm off, marked only by the visibility review. `bench days`
+    # found it (2026-11-23/SYN139943-00000/1-2).
+    source, target, truth, prior = gearbox_pair_the_rescore_slides
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    coarse = res.stages["coarse"]
+    assert coarse.extra["chosen"] == "prior" and coarse.extra["timings"].get("prior_rescore_kept") == 1
+    np.testing.assert_allclose(coarse.T_target_source, prior, atol=1e-9)
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.2
+
+
+def test_a_kept_prior_that_pairs_more_raw_points_beats_a_stalled_slide(
+    config, models, bracket_pair_a_slide_outfits_at_the_voxel
+):
+    # The robot pose (0.68 mm GT RMS off) verified at 0.41 against 0.68 for the network's pose slid 20 mm along a face,
+    # below the finalist margin, yet fits better at a point spacing (0.446 against 0.374); the slide agreed with the
+    # robot in rotation, the channels started 20 mm off and the pair ended there (`bench days`, seed 0:
+    # 2026-11-23/SYN39943-00002/0-1). It is still reported failed: neither channel converges on this small overlap.
+    source, target, truth, prior = bracket_pair_a_slide_outfits_at_the_voxel
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is not None or res.review is not None
+    coarse = res.stages["coarse"]
+    assert coarse.extra["chosen"] == "prior" and coarse.extra["timings"].get("prior_over_stalled_leader") == 1
+    assert metrics.gt_point_rmse_mm(source, coarse.T_target_source, truth) < 1.0
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 1.0
+
+
 def test_a_winner_where_the_robot_says_stays_when_the_priors_verification_turned_it(
     config, models, pump_pair_whose_prior_verification_turns
 ):

@@ -442,10 +442,15 @@ def _decide(
     top = max(h["fitness"] for h in hypotheses)
     # Not a robot pose's flips: on bench coarse's 200k-point SO(3) pair 105 with a prior (a gearbox housing) the
     # prior's flip, verified 0.29 below it, reached the screen and won, 180 deg off.
+    # Nor a robot pose kept as given (prior_keep_margin): its fitness is read at the verifier's coarse voxel, where a
+    # pose slid along the overlap pairs more points. A held-out demo bracket's prior, 0.68 mm GT RMS off, scored 0.41
+    # there against 0.68 for the network's pose 20 mm along the face, yet 0.446 against 0.374 at a point spacing; it
+    # never reached the re-score and the pair ended 20 mm off, unmarked.
     finalists = [
         h for h in hypotheses
         if h["fitness"] >= top - config.finalist_margin
         or (config.screen_symmetric and h.get("symmetric_to") not in (None, "prior"))
+        or h.get("kept_as_given")
     ]  # fmt: skip
     fine_voxel = voxel / config.fine_factor
     # Hypotheses that verified to the same pose (identity, centroid and the network often do) are one candidate:
@@ -494,6 +499,16 @@ def _decide(
                         p, config, fine_voxel, T_f, (f_fit, f_rmse, dense), gate
                     )
                     timings["stalled_refines"] = timings.get("stalled_refines", 0) + 1
+                prior = next((h for h in members if h["name"] == "prior" and "given_dense_fitness" in h), None)
+                if prior is not None and prior["given_dense_fitness"] > dense + config.prior_keep_margin:
+                    # The finer re-score slides a robot pose along a face as the verification can (prior_keep_margin):
+                    # a demo gearbox housing's prior, 0.32 mm GT RMS off and kept as given, went 6.5 mm along its
+                    # overlap's one face (dense fitness 0.90 -> 0.79, 5.5 % of the source in the target's free
+                    # space). Then it stands as it came here too.
+                    T0 = se3.from_list(prior["T_initial"])
+                    f_fit, f_rmse = _voxel_score(p, T0, fine_voxel, config.verify_distance_voxels * fine_voxel)
+                    T_f, dense = T0, prior["given_dense_fitness"]
+                    timings["prior_rescore_kept"] = timings.get("prior_rescore_kept", 0) + 1
                 if seen is not None:
                     t_seen, scores = time.perf_counter(), (T_f, f_fit, f_rmse, dense)
                     T_f, f_fit, f_rmse, dense = _denser(p, config, seen(T_f), fine_voxel, gate, scores)
@@ -521,7 +536,18 @@ def _decide(
         # than at two fine voxels stopped short (a flat cover 8.7 deg off, 0.33 against 0.82: the fine channels
         # take it to the truth from there, its clean 180 deg flip scored 0.83): then the fine fitness ranks, flagged.
         unconverged = fine_lead["dense_fitness"] < config.converged_dense_ratio * fine_lead["fine_fitness"]
-        if unconverged:
+        # Unless a robot pose kept as given pairs more raw points than that stalled leader and is converged itself: a
+        # held-out demo bracket's leader had slid 20 mm along a face (fine 0.51, dense 0.37), the prior 0.68 mm off
+        # held 0.45 dense; ranked by fine fitness the slide won, and agreeing with the robot in rotation, unmarked.
+        kept = [
+            h for h in rescored
+            if h.get("kept_as_given") and h["dense_fitness"] >= config.converged_dense_ratio * h["fine_fitness"]
+            and h["dense_fitness"] > fine_lead["dense_fitness"] + config.prior_keep_margin
+        ]  # fmt: skip
+        if unconverged and kept:
+            best, unconverged = kept[0], False
+            timings["prior_over_stalled_leader"] = 1
+        elif unconverged:
             best = fine_lead
         else:
             if target_is_scan:
