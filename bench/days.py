@@ -25,7 +25,7 @@ from registration import metrics
 
 LAST_DAY = date(2026, 11, 30)
 SPEC_MM = 0.1  # what the users ask of a pair (GT point RMSE)
-SEED = 1  # the demo's seed is 0; this bench's days are other parts than `make demo` shows
+SEED = 1  # the demo's seed is 0: by default this bench's days are other parts than `make demo` shows
 PEERS = {"robot_prior": None, "prior_open3d_icp": open3d_icp, "prior_small_gicp": small_gicp_peer}
 
 
@@ -41,12 +41,15 @@ def _summary(gt: np.ndarray, rot: np.ndarray, secs: np.ndarray) -> dict:
     }
 
 
-def _review_stats(gt: np.ndarray, flagged: np.ndarray) -> dict:
+def _review_stats(gt: np.ndarray, flagged: np.ndarray, failed: np.ndarray) -> dict:
     """What the review flag does for a user: out-of-spec pairs it caught, in-spec pairs it sent to review anyway,
-    and the worst pair that reached the catalog unflagged."""
+    and the worst pair that reached the catalog unflagged. A failed pair (an error: the flow reports it failed,
+    its pose archived but not trusted) counts as flagged."""
     out = gt > SPEC_MM
+    flagged = flagged | failed
     clear = ~flagged
     return {
+        "failed": int(failed.sum()),
         "flagged": int(flagged.sum()),
         "out_of_spec": int(out.sum()),
         "out_of_spec_flagged": int((out & flagged).sum()),
@@ -64,6 +67,7 @@ def run(
     parts: int = 3,
     views: int = 3,
     points: int | None = None,
+    seed: int = SEED,
     progress=None,
 ) -> dict:
     """Register `days` generated production days (default 30; 1 with --quick) with medpnet and the peers."""
@@ -81,7 +85,7 @@ def run(
     rows = []
     try:
         for k in range(days):
-            write_inbox_day(workdir, first + timedelta(days=k), parts, views, SEED, points)
+            write_inbox_day(workdir, first + timedelta(days=k), parts, views, seed, points)
         for ref in discover_pairs(workdir, first, LAST_DAY):
             pair = load_pair(ref)
             T_gt = pair.gt_T_target_source
@@ -89,7 +93,7 @@ def run(
             t0 = time.perf_counter()
             res = register(pair.source, pair.target, config, models, prior_T_target_source=pair.prior_T_target_source)
             estimates = {"medpnet": (res.T_target_source, time.perf_counter() - t0)}
-            row["review"] = res.review
+            row["review"], row["error"] = res.review, res.error
             scale = Scale.of(pair.target)
             for name, peer in PEERS.items():
                 t0 = time.perf_counter()
@@ -116,14 +120,15 @@ def run(
         for name in ("medpnet", *PEERS)
     }
     gt, flagged = column("medpnet", "gt_rmse_mm"), np.array([bool(r["review"]) for r in rows])
-    methods["medpnet"].update(_review_stats(gt, flagged))
+    failed = np.array([bool(r["error"]) for r in rows])
+    methods["medpnet"].update(_review_stats(gt, flagged, failed))
     families = sorted({r["family"] for r in rows})
     by_family = {}
     for fam in families:
         sel = np.array([r["family"] == fam for r in rows])
         by_family[fam] = {
             **_summary(gt[sel], column("medpnet", "rot_deg")[sel], column("medpnet", "seconds")[sel]),
-            **_review_stats(gt[sel], flagged[sel]),
+            **_review_stats(gt[sel], flagged[sel], failed[sel]),
         }
     med = methods["medpnet"]
     ratios = {
@@ -146,7 +151,7 @@ def run(
             "parts_per_day": parts,
             "views_per_part": views,
             "points_per_view": points,
-            "seed": SEED,
+            "seed": seed,
             "spec_mm": SPEC_MM,
             "prior": "the robot's reported poses (the inbox's pose files), as the nightly flow passes them",
         },

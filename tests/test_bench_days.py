@@ -24,8 +24,9 @@ def test_a_day_is_registered_from_the_inbox_and_read_against_the_truth(tmp_path)
     assert med["within_spec"] == np.mean(gt["medpnet"] <= days.SPEC_MM)
     out_of_spec = np.sum(gt["medpnet"] > days.SPEC_MM)
     assert med["out_of_spec"] == med["out_of_spec_flagged"] + med["out_of_spec_unflagged"] == out_of_spec
-    flagged = np.array([bool(r["review"]) for r in rows])
+    flagged = np.array([bool(r["review"] or r["error"]) for r in rows])
     assert med["flagged"] == flagged.sum() == med["out_of_spec_flagged"] + med["in_spec_flagged"]
+    assert med["failed"] == sum(bool(r["error"]) for r in rows) <= med["flagged"]
     assert back["targets"]["every_out_of_spec_pair_flagged"] == (med["out_of_spec_unflagged"] == 0)
     assert sum(f["n"] for f in back["medpnet_by_family"].values()) == 3
     assert back["ratios"]["robot_prior_median_over_medpnet"] > 2.0

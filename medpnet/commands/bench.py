@@ -94,9 +94,10 @@ def days(
     points: int = typer.Option(
         None, "--points", help="Points per view (default 20000, as the demo; 8000 with --quick)."
     ),
+    seed: int = typer.Option(1, "--seed", help="Seed of the generated parts (the demo's is 0)."),
 ):
     """Production days as the nightly flow registers them: pairs within 0.1 mm, and every one beyond it flagged?"""
-    _run("days", quick, out, days=n_days, points=points)
+    _run("days", quick, out, days=n_days, points=points, seed=seed)
 
 
 def register(app: typer.Typer) -> None:
