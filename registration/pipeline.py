@@ -48,6 +48,13 @@ class PipelineConfig(Config):
     min_fitness: float = Field(
         0.15, ge=0, le=1, description="fused inlier fraction below this: no overlap, the pair fails"
     )
+    # Each channel's convergence test is its own (ICP: its final residual within 0.4 of its gate; NDT: its fitness),
+    # and on a small bracket at 20k points both failed on a pose 0.006 mm off whose fused fit paired 94 % of the source
+    # (`bench days`, seed 0): the pair was reported failed, "the clouds may not overlap". Such a pose is kept and marked
+    # for review; below this it fails as before (a small-overlap bracket at 0.46, 0.55 mm off).
+    unconverged_min_fitness: float = Field(
+        0.5, ge=0, le=1, description="channels unconverged: a fused fit pairing at least this much is kept, for review"
+    )
     mesh_spacing_factor: float = Field(0.7, gt=0, description="mesh target sampled at this x the source spacing")
     mesh_max_points: int = Field(400_000, ge=1000, description="cap on the points sampled from a mesh target")
     mesh_min_points: int = Field(5_000, ge=100)
@@ -373,13 +380,10 @@ def register(
     review_visibility(prepared, fused, config.coarse.visibility, target_is_scan)
 
     error = None
-    if not fused.converged or fused.fitness < config.min_fitness:
+    failure = fused_failure(fused, config)
+    if failure:
         fused.converged = False
-        error = (
-            f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (inlier fraction within "
-            f"{fused.extra.get('trunc_mm', float('nan')):.2f} mm; need >= {config.min_fitness}), "
-            f"coarse fitness {coarse.fitness:.3f}: the clouds may not overlap"
-        )
+        error = f"no trustworthy alignment: {failure}; coarse fitness {coarse.fitness:.3f}"
     weights = dict(fused.extra.get("weights", {}))
     flt = fused.extra.get("filter", {})
     if "epsilon_trans_mm" in flt:
@@ -396,6 +400,27 @@ def register(
         config_fingerprint=config.fingerprint(),
         error=error,
     )
+
+
+def fused_failure(fused: StageResult, config: PipelineConfig) -> str | None:
+    """Why the pair fails on its fused pose, or None: it pairs under `min_fitness` of the source (no overlap), or
+    neither channel converged and it pairs under `unconverged_min_fitness`. An unconverged pose that pairs more is
+    kept and marked for review (`fused.extra["unconverged_review"]`, read by `RegistrationResult.review`)."""
+    trunc = f"inlier fraction within {fused.extra.get('trunc_mm', float('nan')):.2f} mm"
+    if fused.fitness < config.min_fitness:
+        return f"fused fitness {fused.fitness:.3f} ({trunc}; need >= {config.min_fitness}): the clouds may not overlap"
+    if fused.converged:
+        return None
+    if fused.fitness < config.unconverged_min_fitness:
+        return (
+            f"neither fine channel converged, and the fused pose pairs only {fused.fitness:.3f} ({trunc}; need >= "
+            f"{config.unconverged_min_fitness} then)"
+        )
+    fused.extra["unconverged_review"] = (
+        f"neither fine channel met its convergence test, though the fused pose pairs {fused.fitness:.0%} of the "
+        "source: its position may be off"
+    )
+    return None
 
 
 def failed_result(message: str, config: PipelineConfig | None = None) -> RegistrationResult:

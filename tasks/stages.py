@@ -279,13 +279,12 @@ def archive_task(
         model_versions=dict(spec.model_versions),
         config_fingerprint=spec.config_fingerprint,
     )
-    config = config_for(spec)
-    if not fused.converged or fused.fitness < config.min_fitness:
+    from registration.pipeline import fused_failure
+
+    failure = fused_failure(fused, config_for(spec))
+    if failure:
         # As registration.pipeline.register decides: archived for inspection, but the pair failed.
-        result.error = (
-            f"no trustworthy alignment: fused fitness {fused.fitness:.3f} (need >= {config.min_fitness}); "
-            f"{fused.message}"
-        )
+        result.error = f"no trustworthy alignment: {failure}; {fused.message}"
     stats = pair_metrics(pair, result)
     stats["T_target_source"] = se3.as_list(result.T_target_source)
     if result.error:

@@ -73,6 +73,13 @@ def bracket_pair_a_slide_outfits_at_the_voxel():
 
 
 @pytest.fixture(scope="session")
+def bracket_pair_neither_channel_calls_converged():
+    """The production day 2026-11-27 (seed 0): SYN39947-00002 (a bracket), views 1 -> 0, where ICP's residual test
+    and NDT's fitness test both fail on poses within 0.01 mm of the truth."""
+    return demo_gearbox_pair(39_947, k=0, part=2)
+
+
+@pytest.fixture(scope="session")
 def pump_pair_whose_prior_verification_turns():
     """The held-out production day 2026-12-03 (seed 2): SYN239953-00001 (a pump body), views 1 -> 0, where the coarse
     verifier's short ICP turns the robot pose (0.05 deg off) 25 deg."""

@@ -119,6 +119,20 @@ def test_a_kept_prior_that_pairs_more_raw_points_beats_a_stalled_slide(
     assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 1.0
 
 
+def test_a_pose_that_fits_where_neither_channel_converged_is_kept_for_review(
+    config, models, bracket_pair_neither_channel_calls_converged
+):
+    # ICP's final residual (0.66 mm) is past 0.4 of its 1.6 mm gate and NDT's fitness (0.36) under 0.5, on poses 0.003
+    # and 0.006 mm off: the pair was reported failed, "the clouds may not overlap", though the fused pose pairs 94 %.
+    source, target, truth, prior = bracket_pair_neither_channel_calls_converged
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert not res.stages["icp"].converged and not res.stages["ndt"].converged
+    assert res.error is None, res.error
+    assert res.review is not None and "neither fine channel met its convergence test" in res.review, res.review
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.1
+    assert RegistrationResult.from_json(res.to_json()).review == res.review  # the archive says it too
+
+
 def test_a_winner_where_the_robot_says_stays_when_the_priors_verification_turned_it(
     config, models, pump_pair_whose_prior_verification_turns
 ):
