@@ -445,7 +445,7 @@ def _decide(
     # Nor a robot pose kept as given (prior_keep_margin): its fitness is read at the verifier's coarse voxel, where a
     # pose slid along the overlap pairs more points. A held-out demo bracket's prior, 0.68 mm GT RMS off, scored 0.41
     # there against 0.68 for the network's pose 20 mm along the face, yet 0.446 against 0.374 at a point spacing; it
-    # never reached the re-score and the pair ended 20 mm off, unmarked.
+    # never reached the re-score, and the fine channels started and ended 20 mm off.
     finalists = [
         h for h in hypotheses
         if h["fitness"] >= top - config.finalist_margin
@@ -538,7 +538,7 @@ def _decide(
         unconverged = fine_lead["dense_fitness"] < config.converged_dense_ratio * fine_lead["fine_fitness"]
         # Unless a robot pose kept as given pairs more raw points than that stalled leader and is converged itself: a
         # held-out demo bracket's leader had slid 20 mm along a face (fine 0.51, dense 0.37), the prior 0.68 mm off
-        # held 0.45 dense; ranked by fine fitness the slide won, and agreeing with the robot in rotation, unmarked.
+        # held 0.45 dense; ranked by fine fitness the slide won, its flag cleared as it agrees with the robot in turn.
         kept = [
             h for h in rescored
             if h.get("kept_as_given") and h["dense_fitness"] >= config.converged_dense_ratio * h["fine_fitness"]
