@@ -94,10 +94,9 @@ def run(
             res = register(pair.source, pair.target, config, models, prior_T_target_source=pair.prior_T_target_source)
             estimates = {"medpnet": (res.T_target_source, time.perf_counter() - t0)}
             row["review"], row["error"] = res.review, res.error
-            scale = Scale.of(pair.target)
+            scale, prior = Scale.of(pair.target), pair.prior_T_target_source
             for name, peer in PEERS.items():
                 t0 = time.perf_counter()
-                prior = pair.prior_T_target_source
                 T = prior if peer is None else peer(pair.source, pair.target, prior, scale)
                 estimates[name] = (np.asarray(T), time.perf_counter() - t0)
             for name, (T, s) in estimates.items():

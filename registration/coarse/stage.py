@@ -260,16 +260,21 @@ def _voxel_score(p: Prepared, T_target_source: np.ndarray, voxel: float, gate_mm
     return float(inliers.mean()), float(np.sqrt(d2[inliers, 0].mean()))
 
 
+def _as_given(p: Prepared, h: dict, config: CoarseConfig, voxel: float) -> tuple[np.ndarray, float, float]:
+    """The prior hypothesis `h` at the pose the robot gave, with its (fitness, rmse_mm) as it stands at `voxel`."""
+    T0 = se3.from_list(h["T_initial"])
+    return T0, *_voxel_score(p, T0, voxel, config.verify_distance_voxels * voxel)
+
+
 def _keep_prior_if_verification_slid(p: Prepared, h: dict, config: CoarseConfig, voxel: float) -> None:
     """The prior hypothesis `h` back at the pose it was given when that fits better at a point spacing than where
     its verification took it (see CoarseConfig.prior_keep_margin); both dense fitnesses go into `h`."""
     gate = config.dense_gate_spacings * p.spacing_mm
-    T0 = se3.from_list(h["T_initial"])
-    given = p.dense_fitness(T0, gate, config.dense_points)
+    given = p.dense_fitness(se3.from_list(h["T_initial"]), gate, config.dense_points)
     verified = p.dense_fitness(se3.from_list(h["T_target_source"]), gate, config.dense_points)
     h.update(given_dense_fitness=given, verified_dense_fitness=verified)
     if given > verified + config.prior_keep_margin:
-        fitness, rmse = _voxel_score(p, T0, voxel, config.verify_distance_voxels * voxel)
+        T0, fitness, rmse = _as_given(p, h, config, voxel)
         h.update(T_target_source=se3.as_list(T0), fitness=fitness, rmse_mm=rmse, kept_as_given=True)
 
 
@@ -505,9 +510,8 @@ def _decide(
                     # a demo gearbox housing's prior, 0.32 mm GT RMS off and kept as given, went 6.5 mm along its
                     # overlap's one face (dense fitness 0.90 -> 0.79, 5.5 % of the source in the target's free
                     # space). Then it stands as it came here too.
-                    T0 = se3.from_list(prior["T_initial"])
-                    f_fit, f_rmse = _voxel_score(p, T0, fine_voxel, config.verify_distance_voxels * fine_voxel)
-                    T_f, dense = T0, prior["given_dense_fitness"]
+                    T_f, f_fit, f_rmse = _as_given(p, prior, config, fine_voxel)
+                    dense = prior["given_dense_fitness"]
                     timings["prior_rescore_kept"] = timings.get("prior_rescore_kept", 0) + 1
                 if seen is not None:
                     t_seen, scores = time.perf_counter(), (T_f, f_fit, f_rmse, dense)
