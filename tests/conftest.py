@@ -87,6 +87,13 @@ def pump_pair_whose_prior_verification_turns():
 
 
 @pytest.fixture(scope="session")
+def pump_pair_a_rescue_turns_away():
+    """The production day 2026-11-04 (seed 0): SYN39924-00001 (a pump body), views 2 -> 1, where the verification
+    turns the robot pose 25 deg about the bore and the rescue finds a pose 60 deg off that pairs more."""
+    return demo_gearbox_pair(39_924, k=1, part=1)
+
+
+@pytest.fixture(scope="session")
 def gearbox_pair_icp_slides_unsettled():
     """The production day 2026-11-26 (seed 0): SYN39946-00000, views 1 -> 0, whose ICP's finest level still slides
     after its 60 iterations (ICP 0.17 mm GT RMS off, NDT 0.09) while every level tests well held (1.75e-3)."""

@@ -133,23 +133,35 @@ def test_a_pose_that_fits_where_neither_channel_converged_is_kept_for_review(
     assert RegistrationResult.from_json(res.to_json()).review == res.review  # the archive says it too
 
 
-def test_a_winner_where_the_robot_says_stays_when_the_priors_verification_turned_it(
+def test_a_robot_pose_its_verification_turns_about_the_bore_stands_as_given(
     config, models, pump_pair_whose_prior_verification_turns
 ):
     # A held-out `make demo` day (seed 2, 2026-12-03: SYN239953-00001, a pump body, views 1 -> 0). The robot pose is
-    # 0.05 deg off; the coarse verifier's short ICP turned it 25 deg, within the fitness slack of the winner (the
-    # network from a quarter-turn start, 0.03 deg off). Keeping that slid prior left the pair 48 mm GT RMS off, marked
-    # only by the visibility review; the winner agrees with the robot as it reported the pose, so it stays.
+    # 0.05 deg off; the coarse verifier's short ICP turns it 25 deg about the bore, to a pose that pairs about as much
+    # of the target at a point spacing (keeping that slid prior once left the pair 48 mm GT RMS off). A robot errs by a
+    # degree or two, not 25: the pose stands as given (prior_max_turn_deg) and the pair registers.
     source, target, truth, prior = pump_pair_whose_prior_verification_turns
     assert metrics.rotation_error_deg(prior, truth) < 0.1
     res = register(source, target, config, models, prior_T_target_source=prior)
     assert res.error is None, res.error
-    coarse = res.stages["coarse"]
-    h = next(h for h in coarse.extra["hypotheses"] if h["name"] == "prior")
-    assert metrics.rotation_error_deg(se3.from_list(h["fine_T_target_source"]), truth) > 10.0  # its verification slid
-    assert coarse.extra["chosen"] != "prior" and "the robot-pose prior agrees" in coarse.message
+    h = next(h for h in res.stages["coarse"].extra["hypotheses"] if h["name"] == "prior")
+    assert h["kept_as_given"] and h["kept_as_given_why"].startswith("turned"), h.get("kept_as_given_why")
+    assert metrics.rotation_error_deg(se3.from_list(h["fine_T_target_source"]), truth) < 0.5
     assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.05
     assert res.review is None, res.review
+
+
+def test_a_robot_pose_held_as_given_beats_a_rescue_a_turn_away(config, models, pump_pair_a_rescue_turns_away):
+    # `bench days` (seed 0, 2026-11-04/SYN39924-00001/1-2): the robot pose, 0.07 deg off, verified 25 deg about the
+    # bore; the stage's rescue then found a pose 60 deg off that paired more still, the prior's slid pose lost to it and
+    # the pair ended 55 mm GT RMS off, marked "pass a robot-pose prior" though one was passed.
+    source, target, truth, prior = pump_pair_a_rescue_turns_away
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    coarse = res.stages["coarse"]
+    assert coarse.extra["chosen"] == "prior", coarse.message
+    assert metrics.rotation_error_deg(coarse.T_target_source, truth) < 0.5
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.05
 
 
 def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, gearbox_pair_icp_slides_unsettled):

@@ -88,6 +88,18 @@ class CoarseConfig(Config):
     prior_keep_margin: float = Field(
         0.02, ge=0, description="the prior as given stands when its dense fitness beats its verified pose's by this"
     )
+    # A robot reports the view to a degree or two, so a verification (or the finer re-score) that turns its pose much
+    # further walked along a turn the geometry does not hold: about a pump body's bore two partial views pair more of
+    # each other turned onto the same arc than where they are. On `bench days` (seed 0) three demo pump bodies' robot
+    # poses, 0.06-0.1 deg off, verified 20-25 deg about the bore (dense fitness 0.81-0.87 -> 0.91-0.97) and the
+    # pairs ended 27-135 mm off. Such a turn is the prior's walk, not its correction, while the pose as given still
+    # pairs a fair share of what the turn pairs (a wrong robot pose, another fixture, pairs far less).
+    prior_max_turn_deg: float = Field(
+        5.0, gt=0, description="a verification turning the prior further than this leaves it as given, when it fits"
+    )
+    prior_turn_min_fitness_ratio: float = Field(
+        0.7, ge=0, le=1, description="... 'fits': its dense fitness at least this x the turned pose's"
+    )
     symmetry_flips: bool = Field(True, description="also verify 180 deg flips of the leader about principal axes")
     round_axis_ratio: float = Field(0.8, gt=0, le=1, description="two principal spreads this close: a round axis")
     # Pump bodies carry stubs on quarter azimuths and bolt circles of 6: a quarter or a sixth turn of the leader
@@ -266,14 +278,31 @@ def _as_given(p: Prepared, h: dict, config: CoarseConfig, voxel: float) -> tuple
     return T0, *_voxel_score(p, T0, voxel, config.verify_distance_voxels * voxel)
 
 
+def _prior_walked(h: dict, T: np.ndarray, dense: float, config: CoarseConfig) -> str | None:
+    """Why the prior hypothesis `h` should stand as given rather than at T (dense fitness `dense`), or None: the pose
+    as given pairs more raw points (prior_keep_margin), or T turned it past prior_max_turn_deg while the pose as
+    given still fits (prior_turn_min_fitness_ratio)."""
+    given = h["given_dense_fitness"]
+    if given > dense + config.prior_keep_margin:
+        return "fits better"
+    turn = se3.geodesic_rotation_error_deg(T[:3, :3], se3.from_list(h["T_initial"])[:3, :3])
+    if turn > config.prior_max_turn_deg and given >= config.prior_turn_min_fitness_ratio * dense:
+        return f"turned {turn:.0f} deg"
+    return None
+
+
 def _keep_prior_if_verification_slid(p: Prepared, h: dict, config: CoarseConfig, voxel: float) -> None:
     """The prior hypothesis `h` back at the pose it was given when that fits better at a point spacing than where
-    its verification took it (see CoarseConfig.prior_keep_margin); both dense fitnesses go into `h`."""
+    its verification took it, or its verification turned it further than a robot errs (see
+    CoarseConfig.prior_keep_margin, prior_max_turn_deg); both dense fitnesses go into `h`."""
     gate = config.dense_gate_spacings * p.spacing_mm
     given = p.dense_fitness(se3.from_list(h["T_initial"]), gate, config.dense_points)
-    verified = p.dense_fitness(se3.from_list(h["T_target_source"]), gate, config.dense_points)
+    T_verified = se3.from_list(h["T_target_source"])
+    verified = p.dense_fitness(T_verified, gate, config.dense_points)
     h.update(given_dense_fitness=given, verified_dense_fitness=verified)
-    if given > verified + config.prior_keep_margin:
+    why = _prior_walked(h, T_verified, verified, config)
+    if why is not None:
+        h["kept_as_given_why"] = why
         T0, fitness, rmse = _as_given(p, h, config, voxel)
         h.update(T_target_source=se3.as_list(T0), fitness=fitness, rmse_mm=rmse, kept_as_given=True)
 
@@ -505,13 +534,15 @@ def _decide(
                     )
                     timings["stalled_refines"] = timings.get("stalled_refines", 0) + 1
                 prior = next((h for h in members if h["name"] == "prior" and "given_dense_fitness" in h), None)
-                if prior is not None and prior["given_dense_fitness"] > dense + config.prior_keep_margin:
-                    # The finer re-score slides a robot pose along a face as the verification can (prior_keep_margin):
+                walked = _prior_walked(prior, T_f, dense, config) if prior is not None else None
+                if walked is not None:
+                    # The finer re-score slides a robot pose along a face (prior_keep_margin) or turns it about a bore
+                    # (prior_max_turn_deg) as the verification can:
                     # a demo gearbox housing's prior, 0.32 mm GT RMS off and kept as given, went 6.5 mm along its
                     # overlap's one face (dense fitness 0.90 -> 0.79, 5.5 % of the source in the target's free
                     # space). Then it stands as it came here too.
                     T_f, f_fit, f_rmse = _as_given(p, prior, config, fine_voxel)
-                    dense = prior["given_dense_fitness"]
+                    dense, prior["rescore_kept_why"] = prior["given_dense_fitness"], walked
                     timings["prior_rescore_kept"] = timings.get("prior_rescore_kept", 0) + 1
                 if seen is not None:
                     t_seen, scores = time.perf_counter(), (T_f, f_fit, f_rmse, dense)
