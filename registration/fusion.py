@@ -1146,6 +1146,22 @@ def _polish(
     return (T_pol if kept else T), info
 
 
+def _held(T: np.ndarray, surface: ResidualSurface, check: np.ndarray, ruled_out: dict, seconds: float) -> StageResult:
+    """The fused result at a held pose where every channel was ruled out (see fuse_transforms), marked for review."""
+    rmse, fitness = surface.inlier_stats(se3.apply(T, check))
+    why = "; ".join(f"{k} {v}" for k, v in ruled_out.items())
+    review = (
+        f"every fine channel turned off the robot pose ({why}), a turn the geometry does not hold on this scan: the "
+        "robot pose is returned unrefined, to the robot's precision (about a millimetre), not the scan's"
+    )
+    return StageResult(
+        method="fused", T_target_source=np.asarray(T, dtype=np.float64).copy(), fitness=fitness, rmse_mm=rmse,
+        converged=bool(fitness > 0), seconds=seconds, message="held the robot pose: " + why,
+        extra={"held": True, "held_review": review, "ruled_out": dict(ruled_out), "spacing_mm": surface.spacing_mm,
+               "trunc_mm": surface.trunc_mm, "weights": {}},
+    )  # fmt: skip
+
+
 def fuse_transforms(
     source: np.ndarray,
     target: np.ndarray,
@@ -1156,11 +1172,15 @@ def fuse_transforms(
     surface: ResidualSurface | None = None,
     target_is_scan: bool = True,
     ruled_out: dict[str, str] | None = None,
+    held_T_target_source: np.ndarray | None = None,
 ) -> StageResult:
     """Fuse the ICP and NDT channels: MLP weight, geodesic blend on SE(3), then the epsilon filter.
 
     `ruled_out` names channels to leave out, with why (`registration.pipeline.prior_walk_offs`: one that turned
     away from a kept robot-pose prior); the fusion goes on with the other, as with one that returned no transform.
+    `held_T_target_source`: where every channel is ruled out, the pose to return instead, unrefined and marked for
+    review (`held_review`): the robot pose the coarse stage held against a turn
+    (`registration.pipeline.held_robot_pose`).
 
     `surface` (from `residual_surface(target, config)`) may be built ahead, e.g. while a channel still runs.
     `target_is_scan` False (a CAD model's sample): the polish runs one way whatever `config.polish_symmetric` says.
@@ -1172,6 +1192,8 @@ def fuse_transforms(
     channels = {"icp": icp.T_target_source, "ndt": ndt.T_target_source}
     ruled_out = ruled_out or {}
     valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4) and k not in ruled_out}
+    if not valid and held_T_target_source is not None and ruled_out:
+        return _held(held_T_target_source, surface, check, ruled_out, time.perf_counter() - t0)
     if not valid:
         return StageResult("fused", np.eye(4), message="fusion: neither channel returned a finite rigid transform")
     ch_scores, _ = surface.common_scores(check, valid)

@@ -229,17 +229,37 @@ def fine_start(
     return start, icp
 
 
+def held_robot_pose(coarse: StageResult) -> bool:
+    """Whether the coarse pose is the robot pose the coarse stage held against a turn: its verification or finer
+    re-score turned it further than a robot errs (`coarse.prior_max_turn_deg`), so the geometry is known not to hold
+    that turn on this pair."""
+    prior = _prior_hypothesis(coarse) if coarse.extra.get("chosen") == "prior" else None
+    return prior is not None and any(
+        str(prior.get(k) or "").startswith("turned") for k in ("kept_as_given_why", "rescore_kept_why")
+    )
+
+
 def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], config: PipelineConfig) -> dict[str, str]:
     """The fine channels that turned further than `prior_max_rotation_deg` from a coarse pose the robot vouches for
     (the kept robot-pose prior, or a winner within `prior_agree_deg` of the robot pose as given), with why: the fusion
     leaves them out. A robot reports the view to a degree or two, so a channel 60 deg off it walked along a turn the
     geometry does not hold (a pump body about its bore), where the fusion's residual cannot tell the two apart. When
-    every channel walked off there is nothing to prefer: none is left out."""
+    every channel walked off there is nothing to prefer: none is left out.
+
+    From a robot pose held against a turn (`held_robot_pose`) the gate is the coarse stage's own,
+    `coarse.prior_max_turn_deg`, and every channel may be left out: the fusion then returns that pose, marked
+    (`fuse_transforms`' `held_T_target_source`). The coarse stage already saw the geometry turn this pose; a channel
+    that turns it as far walked the same way. On `bench days` (seeds 0 and 3) two sparse pump bodies' channels turned
+    8-21 deg about the bore from robot poses 0.02-0.06 deg off and the pairs ended 17 and 77 mm off, marked; held,
+    they end at the robot's 0.37 and 0.68 mm, marked."""
     gate = config.prior_max_rotation_deg
     if gate is None:
         return {}
     R_coarse = coarse.T_target_source[:3, :3]
-    if coarse.extra.get("chosen") == "prior":
+    held = held_robot_pose(coarse)
+    if held:
+        gate, what = min(gate, config.coarse.prior_max_turn_deg), "the robot pose held as given"
+    elif coarse.extra.get("chosen") == "prior":
         what = "the kept robot-pose prior"
     else:
         # A winner where the robot says (a held-out demo pump body: the network 0.03 deg off, agreeing with the robot
@@ -259,7 +279,7 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
             turn = se3.geodesic_rotation_error_deg(T[:3, :3], R_coarse)
             if turn > gate:
                 out[name] = f"turned {turn:.0f} deg from {what} (more than {gate:.0f})"
-    return out if len(out) < len(channels) else {}
+    return out if len(out) < len(channels) or held else {}
 
 
 def coarse_stage(
@@ -374,6 +394,7 @@ def register(
     fused = fuse_transforms(
         source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan,
         ruled_out=prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config),
+        held_T_target_source=coarse.T_target_source if held_robot_pose(coarse) else None,
     )  # fmt: skip
     if normals_future is not None:
         normals_future.cancel()  # not started: the fusion did without them; nothing else waits on it

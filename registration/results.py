@@ -114,7 +114,8 @@ class RegistrationResult:
         """Why a person should look at this registered pair, or None: the coarse pose was not unique (a
         near-symmetric part without a prior), the target's sensor rules the final pose out, the two channels ended
         far apart with fits no residual can rank, the polish moved the pose far on a sparse scan, neither channel
-        converged on a pose that still fits, or the overlap leaves the pose weakly held (mostly one surface)."""
+        converged on a pose that still fits, every channel turned off a robot pose held against a turn (the robot's
+        pose returned), or the overlap leaves the pose weakly held (mostly one surface)."""
         coarse, fused = self.stages.get("coarse"), self.stages.get("fused")
         reasons = [
             f"coarse pose ambiguous: {coarse.extra['ambiguous']}" if coarse and coarse.extra.get("ambiguous") else None,
@@ -122,6 +123,7 @@ class RegistrationResult:
             f"fusion: {fused.extra['channels_review']}" if fused and fused.extra.get("channels_review") else None,
             f"fusion: {fused.extra['polish_review']}" if fused and fused.extra.get("polish_review") else None,
             f"fusion: {fused.extra['unconverged_review']}" if fused and fused.extra.get("unconverged_review") else None,
+            f"fusion: {fused.extra['held_review']}" if fused and fused.extra.get("held_review") else None,
             weakly_held(self.stages.get("icp"), self.stages.get("fused"), self.stages.get("ndt")),
         ]
         return "; ".join(r for r in reasons if r) or None

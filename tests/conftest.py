@@ -94,6 +94,14 @@ def pump_pair_a_rescue_turns_away():
 
 
 @pytest.fixture(scope="session")
+def pump_pair_both_channels_turn_off_the_robot_pose():
+    """The production day 2026-11-15 (seed 0): SYN39935-00001 (a pump body, 4 mm point spacing), views 2 -> 1, where
+    the verification turns the robot pose 24 deg about the bore and, from the pose held as given, ICP and NDT turn
+    11 and 14 deg."""
+    return demo_gearbox_pair(39_935, k=1, part=1)
+
+
+@pytest.fixture(scope="session")
 def gearbox_pair_icp_slides_unsettled():
     """The production day 2026-11-26 (seed 0): SYN39946-00000, views 1 -> 0, whose ICP's finest level still slides
     after its 60 iterations (ICP 0.17 mm GT RMS off, NDT 0.09) while every level tests well held (1.75e-3)."""

@@ -164,6 +164,24 @@ def test_a_robot_pose_held_as_given_beats_a_rescue_a_turn_away(config, models, p
     assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.05
 
 
+def test_where_every_channel_turns_off_a_held_robot_pose_that_pose_is_returned_marked(
+    config, models, pump_pair_both_channels_turn_off_the_robot_pose
+):
+    # `bench days` (seed 0, 2026-11-15/SYN39935-00001/1-2): on this sparse pump body the geometry pairs more turned
+    # about the bore than where the views are; the coarse stage held the robot pose (0.06 deg off) as given, then both
+    # fine channels turned 11-14 deg from it and the fused pose ended 77 mm GT RMS off (135 mm before the hold).
+    source, target, truth, prior = pump_pair_both_channels_turn_off_the_robot_pose
+    res = register(source, target, config, models, prior_T_target_source=prior)
+    assert res.error is None, res.error
+    fused = res.stages["fused"]
+    assert fused.extra.get("held") and set(fused.extra["ruled_out"]) == {"icp", "ndt"}, fused.message
+    for name in ("icp", "ndt"):  # the channels did walk: the hold is what keeps the pose
+        assert metrics.rotation_error_deg(res.stages[name].T_target_source, truth) > 5.0
+    np.testing.assert_allclose(res.T_target_source, prior, atol=1e-9)
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 1.0
+    assert res.review is not None and "every fine channel turned off the robot pose" in res.review, res.review
+
+
 def test_an_icp_whose_finest_level_still_slides_marks_the_pair(config, models, gearbox_pair_icp_slides_unsettled):
     # No level tests below the review's eigenvalue ratio, yet the finest level is still moving at its last iteration:
     # where the fit is flat along a face, where it stops is not where the data put it. Without the polish (as below
