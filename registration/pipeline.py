@@ -282,6 +282,13 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
     return out if len(out) < len(channels) or held else {}
 
 
+def prior_fusion_args(coarse: StageResult, channels: dict[str, StageResult], config: PipelineConfig) -> dict:
+    """What the robot-pose prior tells `fuse_transforms`: the channels to leave out (`prior_walk_offs`) and, from a
+    robot pose held against a turn, that pose to return where every channel is left out (`held_robot_pose`)."""
+    held = coarse.T_target_source if held_robot_pose(coarse) else None
+    return {"ruled_out": prior_walk_offs(coarse, channels, config), "held_T_target_source": held}
+
+
 def coarse_stage(
     source: np.ndarray,
     target: np.ndarray,
@@ -393,8 +400,7 @@ def register(
         )  # fmt: skip
     fused = fuse_transforms(
         source, target, icp, ndt, config.fusion, model=models.fusion, surface=surface, target_is_scan=target_is_scan,
-        ruled_out=prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config),
-        held_T_target_source=coarse.T_target_source if held_robot_pose(coarse) else None,
+        **prior_fusion_args(coarse, {"icp": icp, "ndt": ndt}, config),
     )  # fmt: skip
     if normals_future is not None:
         normals_future.cancel()  # not started: the fusion did without them; nothing else waits on it

@@ -197,15 +197,11 @@ def fuse_task(
     """Fusion MLP weight, geodesic blend, epsilon filter; then the final pose's visibility test. With the coarse
     result, a channel that turned away from a kept robot-pose prior is left out, as `register` does."""
     from registration.fusion import fuse_transforms
-    from registration.pipeline import held_robot_pose, prior_walk_offs, review_visibility
+    from registration.pipeline import prior_fusion_args, review_visibility
 
     config, models = pipeline_for(spec)
-    ruled_out = prior_walk_offs(coarse, {"icp": icp, "ndt": ndt}, config) if coarse is not None else None
-    held = coarse.T_target_source if coarse is not None and held_robot_pose(coarse) else None
-    fused = fuse_transforms(
-        pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion, ruled_out=ruled_out,
-        held_T_target_source=held,
-    )  # fmt: skip
+    prior = prior_fusion_args(coarse, {"icp": icp, "ndt": ndt}, config) if coarse is not None else {}
+    fused = fuse_transforms(pair.source, pair.target, icp, ndt, config.fusion, model=models.fusion, **prior)
     review_visibility(prepared(pair), fused, config.coarse.visibility)  # as `register` does: scans, sensor frames
     return fused
 

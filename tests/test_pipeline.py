@@ -322,6 +322,29 @@ def test_prior_walk_offs_leaves_out_only_a_channel_that_turned_away_from_a_kept_
     )
 
 
+def test_from_a_robot_pose_held_against_a_turn_every_channel_past_its_turn_is_left_out_and_the_pose_held():
+    from registration.pipeline import prior_fusion_args
+    from registration.results import StageResult
+
+    T = se3.make_T(se3.rotation_about_axis([0, 0, 1], 20.0), [1.0, 0.0, 0.0])
+    prior = {"name": "prior", "T_initial": se3.as_list(T), "kept_as_given_why": "turned 24 deg"}
+    held = StageResult("coarse", T, extra={"chosen": "prior", "hypotheses": [prior]})
+    seven = StageResult("icp", se3.make_T(se3.rotation_about_axis([0, 0, 1], 7.0)) @ T)
+    three = StageResult("icp", se3.make_T(se3.rotation_about_axis([0, 0, 1], 3.0)) @ T)
+    far = StageResult("ndt", se3.make_T(se3.rotation_about_axis([1, 0, 0], 40.0)) @ T)
+    cfg = PipelineConfig()
+    out = prior_fusion_args(held, {"icp": seven, "ndt": far}, cfg)  # the coarse stage's 5 deg, not 10
+    assert set(out["ruled_out"]) == {"icp", "ndt"} and "held as given" in out["ruled_out"]["icp"]
+    np.testing.assert_array_equal(out["held_T_target_source"], T)
+    assert set(prior_fusion_args(held, {"icp": three, "ndt": far}, cfg)["ruled_out"]) == {"ndt"}
+    # A prior kept because it fits better (a slide along a face), not against a turn: the usual 10 deg, nothing held.
+    slid = StageResult(
+        "coarse", T, extra={"chosen": "prior", "hypotheses": [{**prior, "kept_as_given_why": "fits better"}]}
+    )
+    out = prior_fusion_args(slid, {"icp": seven, "ndt": far}, cfg)
+    assert set(out["ruled_out"]) == {"ndt"} and out["held_T_target_source"] is None
+
+
 def test_scan_registers_to_its_cad_mesh(config, models):
     part = make_part("gearbox_housing", seed=5)
     rng = np.random.default_rng(5)

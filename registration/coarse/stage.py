@@ -90,9 +90,9 @@ class CoarseConfig(Config):
     )
     # A robot reports the view to a degree or two, so a verification (or the finer re-score) that turns its pose much
     # further walked along a turn the geometry does not hold: about a pump body's bore two partial views pair more of
-    # each other turned onto the same arc than where they are. On `bench days` (seed 0) three demo pump bodies' robot
-    # poses, 0.06-0.1 deg off, verified 20-25 deg about the bore (dense fitness 0.81-0.87 -> 0.91-0.97) and the
-    # pairs ended 27-135 mm off. Such a turn is the prior's walk, not its correction, while the pose as given still
+    # each other turned onto the same arc than where they are. On `bench days` (seeds 0 and 3) six demo pump bodies'
+    # robot poses, 0.02-0.1 deg off, verified 20-25 deg about the bore (dense fitness 0.81-0.87 -> 0.91-0.97) and the
+    # pairs ended 16-241 mm off. Such a turn is the prior's walk, not its correction, while the pose as given still
     # pairs a fair share of what the turn pairs (a wrong robot pose, another fixture, pairs far less).
     prior_max_turn_deg: float = Field(
         5.0, gt=0, description="a verification turning the prior further than this leaves it as given, when it fits"
