@@ -28,7 +28,7 @@ from pydantic import Field
 
 from registration import metrics, se3
 from registration.config import Config
-from registration.icp import polish_point_to_plane, polish_target_normals, symmetric_polish
+from registration.icp import polish_point_to_plane, polish_target_normals, symmetric_polish, translate_point_to_plane
 from registration.preprocess import knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
@@ -1146,19 +1146,34 @@ def _polish(
     return (T_pol if kept else T), info
 
 
-def _held(T: np.ndarray, surface: ResidualSurface, check: np.ndarray, ruled_out: dict, seconds: float) -> StageResult:
-    """The fused result at a held pose where every channel was ruled out (see fuse_transforms), marked for review."""
+def _held(
+    source, target, T_held: np.ndarray, surface: ResidualSurface, check: np.ndarray, ruled_out: dict, t0: float
+) -> StageResult:
+    """The fused result at a held pose where every channel was ruled out (see fuse_transforms), marked for review:
+    its rotation as held, its translation fitted to the scan (`translate_point_to_plane`) unless that fits worse."""
+    T_held = np.asarray(T_held, dtype=np.float64)
+    spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
+    index = surface.index if len(surface.points) == len(target) else None
+    T_fit = translate_point_to_plane(
+        source, target, T_held, spacing, target_index=index, target_normals=surface.polish_normals(target, spacing)
+    )
+    scores, _ = surface.common_scores(check, {"held": T_held, "translated": T_fit})
+    kept = bool(scores["translated"] <= scores["held"])
+    T = T_fit if kept else T_held.copy()
     rmse, fitness = surface.inlier_stats(se3.apply(T, check))
     why = "; ".join(f"{k} {v}" for k, v in ruled_out.items())
     review = (
         f"every fine channel turned off the robot pose ({why}), a turn the geometry does not hold on this scan: the "
-        "robot pose is returned unrefined, to the robot's precision (about a millimetre), not the scan's"
+        "robot's rotation is returned"
+        + (", its translation fitted to the scan" if kept else ", the pose unrefined")
+        + " (to the robot's precision, not the scan's)"
     )
+    translation = {"kept": kept, "moved_mm": float(np.linalg.norm(T_fit[:3, 3] - T_held[:3, 3])), "scores_mm": scores}
     return StageResult(
-        method="fused", T_target_source=np.asarray(T, dtype=np.float64).copy(), fitness=fitness, rmse_mm=rmse,
-        converged=bool(fitness > 0), seconds=seconds, message="held the robot pose: " + why,
-        extra={"held": True, "held_review": review, "ruled_out": dict(ruled_out), "spacing_mm": surface.spacing_mm,
-               "trunc_mm": surface.trunc_mm, "weights": {}},
+        method="fused", T_target_source=T, fitness=fitness, rmse_mm=rmse, converged=bool(fitness > 0),
+        seconds=time.perf_counter() - t0, message="held the robot pose's rotation: " + why,
+        extra={"held": True, "held_review": review, "held_translation": translation, "ruled_out": dict(ruled_out),
+               "spacing_mm": surface.spacing_mm, "trunc_mm": surface.trunc_mm, "weights": {}},
     )  # fmt: skip
 
 
@@ -1178,9 +1193,9 @@ def fuse_transforms(
 
     `ruled_out` names channels to leave out, with why (`registration.pipeline.prior_walk_offs`: one that turned
     away from a kept robot-pose prior); the fusion goes on with the other, as with one that returned no transform.
-    `held_T_target_source`: where every channel is ruled out, the pose to return instead, unrefined and marked for
-    review (`held_review`): the robot pose the coarse stage held against a turn
-    (`registration.pipeline.held_robot_pose`).
+    `held_T_target_source`: where every channel is ruled out, the pose to return instead, marked for review
+    (`held_review`), its rotation as given and its translation fitted: the robot pose the coarse stage held against
+    a turn (`registration.pipeline.held_robot_pose`).
 
     `surface` (from `residual_surface(target, config)`) may be built ahead, e.g. while a channel still runs.
     `target_is_scan` False (a CAD model's sample): the polish runs one way whatever `config.polish_symmetric` says.
@@ -1193,7 +1208,7 @@ def fuse_transforms(
     ruled_out = ruled_out or {}
     valid = {k: T for k, T in channels.items() if se3.is_rigid(T, 1e-4) and k not in ruled_out}
     if not valid and held_T_target_source is not None and ruled_out:
-        return _held(held_T_target_source, surface, check, ruled_out, time.perf_counter() - t0)
+        return _held(source, target, held_T_target_source, surface, check, ruled_out, t0)
     if not valid:
         return StageResult("fused", np.eye(4), message="fusion: neither channel returned a finite rigid transform")
     ch_scores, _ = surface.common_scores(check, valid)

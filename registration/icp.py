@@ -710,6 +710,50 @@ def symmetric_polish(
     return se3.interpolate(T_fwd, T_rev, 0.5), T_fwd, T_rev
 
 
+def translate_point_to_plane(
+    source: np.ndarray,
+    target: np.ndarray,
+    T_target_source: np.ndarray,
+    spacing_mm: float,
+    gates_spacings: tuple[float, ...] = (3.0, 1.5, 1.0),
+    max_associations: int = 10,
+    target_index: KnnIndex | None = None,
+    target_normals: np.ndarray | None = None,
+) -> np.ndarray:
+    """T_target_source with its rotation held and its translation fitted by point-to-plane over every source point.
+
+    Where the geometry turns a pose it does not hold (a sparse pump body about its bore: the partial views pair more
+    turned), a rotation known to a robot's 0.05 deg is kept, and the three translations, which the overlap's other
+    faces hold, come from the scan: on two such `bench days` pairs the robot poses' 0.37 and 0.68 mm GT RMS went to
+    0.048 and 0.26 mm (the rest is the robot's rotation error at the part's radius). Gates in target point spacings,
+    each re-associated until a step moves the part by less than 0.1 um; 1 spacing, not the polish's 0.5: with the
+    rotation fixed the wider gate's pairs across an edge pull less than half a spacing's selection by the sampling."""
+    source = np.ascontiguousarray(source, dtype=np.float64)
+    target = np.ascontiguousarray(target, dtype=np.float64)
+    index = target_index if target_index is not None else knn_index(target)
+    normal = target_normals if target_normals is not None else polish_target_normals(target, spacing_mm)
+    T = np.asarray(T_target_source, dtype=np.float64).copy()
+    for gate in gates_spacings:
+        for _ in range(max_associations):
+            q = se3.apply(T, source)
+            idx, d2 = nearest(index, q)
+            idx, near = idx[:, 0], d2[:, 0] <= (gate * spacing_mm) ** 2
+            n = normal[idx[near]]
+            ok = np.isfinite(n).all(axis=1)
+            n, r_q, r_y = n[ok], q[near][ok], target[idx[near]][ok]
+            if len(n) < 3:
+                return T
+            r = np.einsum("ij,ij->i", r_q - r_y, n)
+            H = n.T @ n
+            if np.linalg.eigvalsh(H)[0] <= 1e-9 * max(np.trace(H), 1e-12):
+                return T  # a translation the overlap does not hold: leave it where it was
+            step = -np.linalg.solve(H, n.T @ r)
+            T[:3, 3] += step
+            if np.linalg.norm(step) < 1e-4:
+                break
+    return T
+
+
 def _point_to_plane_fixed(
     p: np.ndarray,
     y: np.ndarray,

@@ -250,8 +250,8 @@ def prior_walk_offs(coarse: StageResult, channels: dict[str, StageResult], confi
     `coarse.prior_max_turn_deg`, and every channel may be left out: the fusion then returns that pose, marked
     (`fuse_transforms`' `held_T_target_source`). The coarse stage already saw the geometry turn this pose; a channel
     that turns it as far walked the same way. On `bench days` (seeds 0 and 3) two sparse pump bodies' channels turned
-    8-21 deg about the bore from robot poses 0.02-0.06 deg off and the pairs ended 17 and 77 mm off, marked; held,
-    they end at the robot's 0.37 and 0.68 mm, marked."""
+    8-21 deg about the bore from robot poses 0.02-0.06 deg off and the pairs ended 17 and 77 mm off, marked; held
+    (the robot's rotation, the translation fitted to the scan), 0.048 and 0.27 mm, marked."""
     gate = config.prior_max_rotation_deg
     if gate is None:
         return {}

@@ -186,3 +186,25 @@ def test_the_polish_robust_pass_removes_the_pull_of_pairs_across_edges():
         p.source, p.target, p.T_target_source, spacing, robust_max_noise_spacings=0.0, **robust
     )
     np.testing.assert_array_equal(skipped, plain)
+
+
+def test_translate_point_to_plane_fits_the_translation_and_keeps_the_rotation():
+    # A pump body 1.5 mm off in translation with its rotation exact: the fit brings the translation in, and a
+    # rotation held 0.2 deg off stays exactly as held (the fit only moves the translation).
+    from registration.icp import translate_point_to_plane
+    from registration.preprocess import prepare
+
+    p = make_pair(7, family="pump_body", size_mm=200.0, n_points=20_000, noise_mm=0.05)
+    spacing = prepare(p.source, p.target, None).spacing_mm
+    off = se3.make_T(t=[1.0, -0.8, 0.7]) @ p.T_target_source
+    T = translate_point_to_plane(p.source, p.target, off, spacing)
+    assert (
+        metrics.translation_error_mm(T, p.T_target_source) < 0.05 < metrics.translation_error_mm(off, p.T_target_source)
+    )
+    np.testing.assert_allclose(T[:3, :3], off[:3, :3], atol=1e-12)
+    tilted = se3.make_T(se3.rotation_about_axis([0.3, 1.0, 0.2], 0.2)) @ off
+    T = translate_point_to_plane(p.source, p.target, tilted, spacing)
+    np.testing.assert_allclose(T[:3, :3], tilted[:3, :3], atol=1e-12)
+    assert metrics.gt_point_rmse_mm(p.clean_source, T, p.T_target_source) < metrics.gt_point_rmse_mm(
+        p.clean_source, tilted, p.T_target_source
+    )

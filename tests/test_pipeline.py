@@ -169,7 +169,8 @@ def test_where_every_channel_turns_off_a_held_robot_pose_that_pose_is_returned_m
 ):
     # `bench days` (seed 0, 2026-11-15/SYN39935-00001/1-2): on this sparse pump body the geometry pairs more turned
     # about the bore than where the views are; the coarse stage held the robot pose (0.06 deg off) as given, then both
-    # fine channels turned 11-14 deg from it and the fused pose ended 77 mm GT RMS off (135 mm before the hold).
+    # fine channels turned 11-14 deg from it and the fused pose ended 77 mm GT RMS off (135 mm before the hold). Held,
+    # the pose keeps the robot's rotation (0.06 deg off) with a translation fitted to the scan.
     source, target, truth, prior = pump_pair_both_channels_turn_off_the_robot_pose
     res = register(source, target, config, models, prior_T_target_source=prior)
     assert res.error is None, res.error
@@ -177,8 +178,11 @@ def test_where_every_channel_turns_off_a_held_robot_pose_that_pose_is_returned_m
     assert fused.extra.get("held") and set(fused.extra["ruled_out"]) == {"icp", "ndt"}, fused.message
     for name in ("icp", "ndt"):  # the channels did walk: the hold is what keeps the pose
         assert metrics.rotation_error_deg(res.stages[name].T_target_source, truth) > 5.0
-    np.testing.assert_allclose(res.T_target_source, prior, atol=1e-9)
-    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 1.0
+    np.testing.assert_allclose(res.T_target_source[:3, :3], prior[:3, :3], atol=1e-9)  # the robot's rotation
+    assert fused.extra["held_translation"]["kept"]  # and a translation fitted to the scan: 0.68 -> 0.27 mm
+    assert metrics.gt_point_rmse_mm(source, res.T_target_source, truth) < 0.5 * metrics.gt_point_rmse_mm(
+        source, prior, truth
+    )
     assert res.review is not None and "every fine channel turned off the robot pose" in res.review, res.review
 
 
