@@ -725,9 +725,9 @@ def translate_point_to_plane(
     Where the geometry turns a pose it does not hold (a sparse pump body about its bore: the partial views pair more
     turned), a rotation known to a robot's 0.05 deg is kept, and the three translations, which the overlap's other
     faces hold, come from the scan: on two such `bench days` pairs the robot poses' 0.37 and 0.68 mm GT RMS went to
-    0.048 and 0.26 mm (the rest is the robot's rotation error at the part's radius). Gates in target point spacings,
-    each re-associated until a step moves the part by less than 0.1 um; 1 spacing, not the polish's 0.5: with the
-    rotation fixed the wider gate's pairs across an edge pull less than half a spacing's selection by the sampling."""
+    0.048 and 0.27 mm (the rest is the robot's rotation error at the part's radius). Gates in target point spacings,
+    each re-associated until a step moves the part by less than 0.1 um; the last is 1 spacing, not the polish's 0.5:
+    on those two pairs a further 0.5-spacing gate gained nothing (0.048 -> 0.048, 0.27 -> 0.28 mm)."""
     source = np.ascontiguousarray(source, dtype=np.float64)
     target = np.ascontiguousarray(target, dtype=np.float64)
     index = target_index if target_index is not None else knn_index(target)
