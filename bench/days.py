@@ -68,9 +68,11 @@ def run(
     views: int = 3,
     points: int | None = None,
     seed: int = SEED,
+    accuracy: bool = False,
     progress=None,
 ) -> dict:
-    """Register `days` generated production days (default 30; 1 with --quick) with medpnet and the peers."""
+    """Register `days` generated production days (default 30; 1 with --quick) with medpnet and the peers;
+    `accuracy`: medpnet with the fusion's accuracy setting (`medpnet register --accuracy`)."""
     from registration.pipeline import PipelineConfig, load_models, register
     from storage.datasets import write_inbox_day
     from tasks.pairs import discover_pairs, load_pair
@@ -78,7 +80,7 @@ def run(
     days = days or (1 if quick else 30)
     points = points or (8_000 if quick else 20_000)
     first = LAST_DAY - timedelta(days=days - 1)
-    config = PipelineConfig()
+    config = PipelineConfig().accuracy() if accuracy else PipelineConfig()
     models = load_models(config)
     started, load0 = now_utc(), machine()["load_average"]
     workdir = Path(tempfile.mkdtemp(prefix="medpnet-bench-days-"))
@@ -151,6 +153,7 @@ def run(
             "views_per_part": views,
             "points_per_view": points,
             "seed": seed,
+            "setting": "accuracy" if accuracy else "default",
             "spec_mm": SPEC_MM,
             "prior": "the robot's reported poses (the inbox's pose files), as the nightly flow passes them",
         },

@@ -204,7 +204,7 @@ def run(quick: bool, out: Path, n_pairs: int | None = None, n_points: int | None
     # pump bodies and flat covers become ambiguous (a 41 mm-off pose out-fitted the truth on one pair).
     n_points = n_points or (8000 if quick else 200_000)
     config = PipelineConfig()
-    accuracy_fusion = config.fusion.model_copy(update=ACCURACY_SETTING)
+    accuracy_fusion = config.accuracy().fusion
     settings = {"accuracy_setting": accuracy_fusion, "referee_pick": config.fusion.model_copy(update=PICKING_REFEREE)}
     models, load_s = _timed(lambda: load_models(config))
     dcp_v2 = _dcp_v2_model()

@@ -19,6 +19,7 @@ from registration.channels import channel_pool, collect_channels, run_channels, 
 from registration.coarse import CoarseConfig, coarse_align, load_coarse_model
 from registration.config import Config
 from registration.fusion import (
+    ACCURACY_SETTING,
     FusionConfig,
     FusionModel,
     fuse_transforms,
@@ -84,6 +85,11 @@ class PipelineConfig(Config):
     prior_start_voxels: float = Field(
         0.0, ge=0, description="ICP first voxel / the verified voxel when the coarse stage kept the prior; 0 = off"
     )
+
+    def accuracy(self) -> PipelineConfig:
+        """This config with the fusion's accuracy setting (`ACCURACY_SETTING`: the symmetric polish on every dense
+        pair), as `medpnet register --accuracy` and `medpnet bench days --accuracy` run it."""
+        return self.model_copy(update={"fusion": self.fusion.model_copy(update=ACCURACY_SETTING)})
 
 
 @dataclass

@@ -30,3 +30,13 @@ def test_a_day_is_registered_from_the_inbox_and_read_against_the_truth(tmp_path)
     assert back["targets"]["every_out_of_spec_pair_flagged"] == (med["out_of_spec_unflagged"] == 0)
     assert sum(f["n"] for f in back["medpnet_by_family"].values()) == 3
     assert back["ratios"]["robot_prior_median_over_medpnet"] > 2.0
+
+
+def test_the_accuracy_setting_is_what_medpnet_runs_and_records(tmp_path):
+    from registration.pipeline import PipelineConfig
+
+    result = days.run(quick=True, out=tmp_path / "days.json", days=1, parts=3, views=2, points=4_000, accuracy=True)
+    assert result["protocol"]["setting"] == "accuracy"
+    assert result["config_fingerprint"] == PipelineConfig().accuracy().fingerprint() != PipelineConfig().fingerprint()
+    gt = {m: np.median([r[m]["gt_rmse_mm"] for r in result["per_pair"]]) for m in ("medpnet", "robot_prior")}
+    assert len(result["per_pair"]) == 3 and gt["medpnet"] < 0.5 * gt["robot_prior"]

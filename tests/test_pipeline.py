@@ -365,16 +365,12 @@ def test_scan_registers_to_its_cad_mesh(config, models):
 
 
 def test_accuracy_setting_polishes_a_scan_one_way_against_its_cad_mesh(config, models):
-    from registration.fusion import ACCURACY_SETTING
-
     part = make_part("pump_body", seed=6)
     rng = np.random.default_rng(6)
     view = scan_views(part, 1, ScannerConfig(n_points=60_000, noise_mm=0.1), rng)[0]
     T_gt = view.T_world_sensor
     prior = se3.make_T(se3.rotation_about_axis([1, 2, 3], 3.0), [3.0, -3.0, 3.0]) @ T_gt
-    cfg = config.model_copy(
-        update={"mesh_max_points": 60_000, "fusion": config.fusion.model_copy(update=ACCURACY_SETTING)}
-    )
+    cfg = config.accuracy().model_copy(update={"mesh_max_points": 60_000})
     res = register(view.points, part, cfg, models, prior_T_target_source=prior)
     polish = res.stages["fused"].extra["polish"]
     # The model's sample is exact: the scan on its planes, not the model on the scan's noisy ones.
@@ -618,3 +614,13 @@ def test_a_channel_that_turns_away_from_a_winner_the_robot_agrees_with_is_left_o
     assert prior_walk_offs(stage(near, chosen="network", hypotheses=[]), channels, config) == {}
     # Both channels walked off: nothing to prefer.
     assert prior_walk_offs(coarse_at(near), {"icp": stage(walked), "ndt": stage(walked)}, config) == {}
+
+
+def test_the_accuracy_config_changes_only_the_fusion_setting_it_names():
+    from registration.fusion import ACCURACY_SETTING
+
+    base = PipelineConfig()
+    acc = base.accuracy()
+    assert {k: getattr(acc.fusion, k) for k in ACCURACY_SETTING} == ACCURACY_SETTING
+    assert acc.fusion.model_copy(update={k: getattr(base.fusion, k) for k in ACCURACY_SETTING}) == base.fusion
+    assert acc.model_copy(update={"fusion": base.fusion}) == base and base.fusion.polish_symmetric is False

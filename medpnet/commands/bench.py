@@ -95,9 +95,12 @@ def days(
         None, "--points", help="Points per view (default 20000, as the demo; 8000 with --quick)."
     ),
     seed: int = typer.Option(1, "--seed", help="Seed of the generated parts (the demo's is 0)."),
+    accuracy: bool = typer.Option(
+        False, "--accuracy", help="medpnet with the fusion's accuracy setting, as `medpnet register --accuracy`."
+    ),
 ):
     """Production days as the nightly flow registers them: pairs within 0.1 mm, and every one beyond it flagged?"""
-    _run("days", quick, out, days=n_days, points=points, seed=seed)
+    _run("days", quick, out, days=n_days, points=points, seed=seed, accuracy=accuracy)
 
 
 def register(app: typer.Typer) -> None:

@@ -125,16 +125,13 @@ def _summary(name: str, result) -> str:
 def _settings(config_path: Path | None, accuracy: bool = False):
     """The settings from the file (and the environment); `accuracy`: the fusion's accuracy setting on top."""
     from medpnet.settings import load_settings
-    from registration.fusion import ACCURACY_SETTING
 
     try:
         settings = load_settings(config_path)
     except Exception as e:  # YAML syntax, validation, missing file: one line naming the file
         raise _Fail(f"{config_path}: bad config ({' '.join(str(e).split())[:400]})", EXIT_USAGE) from None
     if accuracy:
-        pipeline = settings.pipeline
-        fusion = pipeline.fusion.model_copy(update=ACCURACY_SETTING)
-        settings = settings.model_copy(update={"pipeline": pipeline.model_copy(update={"fusion": fusion})})
+        settings = settings.model_copy(update={"pipeline": settings.pipeline.accuracy()})
     return settings
 
 
