@@ -283,12 +283,14 @@ class FusionConfig(Config):
     # unmarked, 3 of them polished 0.42-0.62 mm (a bracket ICP had 3 um off, polished to 0.20 mm); at 0.3 those 3 are
     # marked and 5 more (0.009-0.073 mm off: right, but not knowably so), 62 marked in all against 54. On dense scans
     # the edges hold the minimum: on table 4's 64 pairs at 200k points the polish moved a noisy cover 0.69 mm onto
-    # the truth (0.67 -> 0.021 mm), so the review stays below polish_review_below_points.
+    # the truth (0.67 -> 0.021 mm), so the review stays below polish_review_below_points. 60k is still sparse: on 720
+    # `bench days` pairs at 60k points a 50k bound left 10 past 0.1 mm unmarked; 100k marks the 5 of them polished
+    # 0.44-3.4 mm, and 13 within spec (66 marked against 48).
     polish_review_mm: float = Field(
         0.3, ge=0, description="a polish moving the pose further than this (RMS, mm) on a sparse scan: review (0: off)"
     )
     polish_review_below_points: int = Field(
-        50_000,
+        100_000,
         ge=0,
         description="... a target of fewer points than this: where the polish's minimum is biased (also where "
         "split_review_sparse_fraction applies)",
