@@ -234,6 +234,8 @@ def test_a_polish_that_moves_a_sparse_pose_far_marks_the_pair(config, models, ge
 
     assert _polish_review(polish, 200_000, 0.3, config.fusion) is None
     assert _polish_review(polish, len(target), 3.3, config.fusion.model_copy(update={"polish_review_mm": 0})) is None
+    # 60k points a view is still sparse (bench days at 60k: a 50k bound left 10 past spec unmarked, 5 polished far).
+    assert "polish moved the pose" in (_polish_review(polish, 60_000, 1.0, config.fusion) or "")
 
 
 def test_a_sparse_pose_polished_past_three_times_the_precision_is_marked(
