@@ -29,7 +29,7 @@ from pydantic import Field
 from registration import metrics, se3
 from registration.config import Config
 from registration.icp import polish_point_to_plane, polish_target_normals, symmetric_polish, translate_point_to_plane
-from registration.preprocess import knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
+from registration.preprocess import KnnIndex, knn_index, nearest, pca_planes, point_spacing_mm, robust_extent_mm
 from registration.results import StageResult
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
@@ -704,6 +704,11 @@ class ResidualSurface:
         finally:
             self._polish_lock.release()
 
+    def whole_target_index(self, target: np.ndarray) -> KnnIndex | None:
+        """The surface's kNN index where it holds the whole target (None where the target was past
+        max_target_points and the surface keeps a subset): for the full-resolution steps to reuse."""
+        return self.index if len(self.points) == len(target) else None
+
     def _knn(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         return nearest(self.index, q, k)
 
@@ -1051,7 +1056,7 @@ def _referee(
     ):
         return T, {"ran": False}
     t0 = time.perf_counter()
-    index = surface.index if len(surface.points) == len(target) else None
+    index = surface.whole_target_index(target)
     spacing = point_spacing_mm(np.asarray(target), extent)
     noise_limit = config.referee_adopt_noise_spacings * surface.spacing_mm
     adopt = config.referee_adopt_noise_spacings > 0 and residual_mm > noise_limit
@@ -1112,8 +1117,7 @@ def _polish(
         return T, {"ran": False, "disagreement_mm": disagreement, "fitness": fitness}
     t0 = time.perf_counter()
     spacing = point_spacing_mm(np.asarray(target), extent)
-    # The surface's kNN index is the whole target's unless the target was past max_target_points.
-    index = surface.index if len(surface.points) == len(target) else None
+    index = surface.whole_target_index(target)
     if both_ways:
         # The gates in full: a first gate of 3x a few-um disagreement (half a spacing) left noisy pairs near the start.
         gates = list(config.polish_gates_spacings)
@@ -1155,7 +1159,7 @@ def _held(
     its rotation as held, its translation fitted to the scan (`translate_point_to_plane`) unless that fits worse."""
     T_held = np.asarray(T_held, dtype=np.float64)
     spacing = point_spacing_mm(np.asarray(target), robust_extent_mm(np.asarray(target)))
-    index = surface.index if len(surface.points) == len(target) else None
+    index = surface.whole_target_index(target)
     T_fit = translate_point_to_plane(
         source, target, T_held, spacing, target_index=index, target_normals=surface.polish_normals(target, spacing)
     )
