@@ -30,6 +30,13 @@ def train_coarse(
     family_weight: list[str] = typer.Option(
         None, "--family-weight", help="FAMILY=W: that part family's relative weight in the train pool (others 1)."
     ),
+    hard_fraction: float = typer.Option(
+        0.0,
+        "--hard-fraction",
+        min=0.0,
+        max=1.0,
+        help="Share of each batch drawn by each pool pair's last rotation error (hard-example mining); 0 = uniform.",
+    ),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
     log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
@@ -74,6 +81,7 @@ def train_coarse(
         lr=lr,
         lr_min=lr_min,
         train_head=HeadConfig() if train_head == "robust" else None,
+        hard_fraction=hard_fraction,
     )
 
     def log(rec: dict) -> None:

@@ -105,6 +105,13 @@ class TrainConfig(Config):
         None,
         description="the head the loss is differentiated through and checkpoints are chosen by; None = DCP's head",
     )
+    hard_fraction: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="share of each batch drawn in proportion to each pool pair's last rotation error (online hard-"
+        "example mining: the RMSE is the tail's); the rest uniform. 0 = uniform, the stream of runs before it",
+    )
     threads: int = Field(0, ge=0, description="torch threads; 0 = torch's default")
 
 
@@ -217,6 +224,22 @@ def dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, corr_weight: float = 0.0, corr_
     return loss, parts
 
 
+def rotation_error_deg(R: torch.Tensor, R_gt: torch.Tensor) -> np.ndarray:
+    """Geodesic angle between each estimate and its truth, (B,) degrees."""
+    cos = (((R * R_gt).sum(dim=(1, 2)) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return np.degrees(torch.arccos(cos).double().numpy())
+
+
+def hard_weights(err_deg: list) -> np.ndarray:
+    """Draw probabilities over the pool for hard-example mining: each pair's last rotation error in degrees (so a
+    pair 20 deg off is drawn 20x as often as one 1 deg off, not 400x as its loss would say); a pair not drawn yet
+    counts as the mean of those that were, and 0.1 deg is the floor, so no pair drops out of the stream."""
+    e = np.array([np.nan if v is None else v for v in err_deg], dtype=float)
+    e[np.isnan(e)] = np.nanmean(e) if np.isfinite(e).any() else 1.0
+    e = np.maximum(e, 0.1)
+    return e / e.sum()
+
+
 # ---- the loop ------------------------------------------------------------------------------------------------
 
 
@@ -298,6 +321,8 @@ def train(
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1])
     state = {"step": 0, "elapsed": 0.0, "best": None, "history": []}
+    if cfg.hard_fraction > 0:
+        state["pair_err_deg"] = [None] * len(train_pool)  # None: not drawn yet
     if ckpt_path.is_file():
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=True)
         if ck["config_fingerprint"] != resume_key(cfg):
@@ -330,11 +355,17 @@ def train(
         for g in opt.param_groups:
             g["lr"] = lr_at(cfg, max(step / cfg.steps, state["elapsed"] / budget), step)
         picks = rng.integers(len(train_pool), size=cfg.batch_size)
+        n_hard = round(cfg.hard_fraction * cfg.batch_size)
+        if n_hard:
+            picks[:n_hard] = rng.choice(len(train_pool), size=n_hard, p=hard_weights(state["pair_err_deg"]))
         src, tgt, R_gt, t_gt = batch(
             [pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng, sampling=cfg.sampling) for i in picks]
         )
         R, t, scores = net(src, tgt, cfg.train_head)
         loss, parts = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, cfg.corr_weight, cfg.corr_radius)
+        if n_hard:
+            for i, e in zip(picks, rotation_error_deg(R.detach(), R_gt), strict=True):
+                state["pair_err_deg"][i] = float(e)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
