@@ -518,7 +518,7 @@ BASELINE_NAME = "dcpv2-v6.pt"
 
 
 def shipped_weights_path() -> Path:
-    """registration/weights/edcp-v4.pt inside the installed package (no setup needed)."""
+    """registration/weights/<SHIPPED_NAME> inside the installed package (no setup needed)."""
     return Path(str(resources.files("registration") / "weights" / SHIPPED_NAME))
 
 
