@@ -216,19 +216,13 @@ def test_training_loop_checkpoints_resumes_and_writes_weights(tmp_path):
 def test_hard_example_mining_draws_pairs_by_their_last_error_and_resumes_with_it(tmp_path):
     import json
 
-    from registration.coarse.train import hard_weights, rotation_error_deg
+    from registration.coarse.train import hard_weights
 
     # A pair 20 deg off is drawn 20x as often as one 1 deg off; one not drawn yet reads as the mean of the drawn
     # (7), and 0 deg as the 0.1 floor, so every pair stays in the stream.
     np.testing.assert_allclose(hard_weights([20.0, 1.0, None, 0.0]), np.array([20, 1, 7, 0.1]) / 28.1)
     np.testing.assert_allclose(hard_weights([None, None]), [0.5, 0.5])
     rng = np.random.default_rng(4)
-    Rs = [se3.random_rotation_uniform(rng) for _ in range(6)]
-    est = torch.tensor(np.stack(Rs[:3]))
-    gt = torch.tensor(np.stack(Rs[3:]))
-    want = [se3.geodesic_rotation_error_deg(a, b) for a, b in zip(Rs[:3], Rs[3:], strict=True)]
-    np.testing.assert_allclose(rotation_error_deg(est, gt), want, atol=1e-6)
-
     pool = [(p * 30.0, p * 30.0) for p in (_shape(rng, 80) for _ in range(3))]
     cfg = TrainConfig(net=NetConfig(**TINY), name="edcp-hard", n_points=32, batch_size=2, steps=3, val_every=2,
                       hard_fraction=1.0)  # fmt: skip

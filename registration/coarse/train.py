@@ -224,12 +224,6 @@ def dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, corr_weight: float = 0.0, corr_
     return loss, parts
 
 
-def rotation_error_deg(R: torch.Tensor, R_gt: torch.Tensor) -> np.ndarray:
-    """Geodesic angle between each estimate and its truth, (B,) degrees."""
-    cos = (((R * R_gt).sum(dim=(1, 2)) - 1.0) / 2.0).clamp(-1.0, 1.0)
-    return np.degrees(torch.arccos(cos).double().numpy())
-
-
 def hard_weights(err_deg: list) -> np.ndarray:
     """Draw probabilities over the pool for hard-example mining: each pair's last rotation error in degrees (so a
     pair 20 deg off is drawn 20x as often as one 1 deg off, not 400x as its loss would say); a pair not drawn yet
@@ -364,8 +358,8 @@ def train(
         R, t, scores = net(src, tgt, cfg.train_head)
         loss, parts = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, cfg.corr_weight, cfg.corr_radius)
         if n_hard:
-            for i, e in zip(picks, rotation_error_deg(R.detach(), R_gt), strict=True):
-                state["pair_err_deg"][i] = float(e)
+            for i, r, r_gt in zip(picks, R.detach().double().numpy(), R_gt.double().numpy(), strict=True):
+                state["pair_err_deg"][i] = se3.geodesic_rotation_error_deg(r, r_gt)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
