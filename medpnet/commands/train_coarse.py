@@ -37,6 +37,12 @@ def train_coarse(
         max=1.0,
         help="Share of each batch drawn by each pool pair's last rotation error (hard-example mining); 0 = uniform.",
     ),
+    shape_radii: str = typer.Option(
+        None,
+        "--shape-radii",
+        help="R1,R2,...: also feed each point's local shape in the dense scan at these radii (fractions of the "
+        "part's extent) to the network; a fine-tune from an xyz network starts as it (new inputs at zero).",
+    ),
     threads: int = typer.Option(0, help="torch threads (0 = torch's default)."),
     work_dir: Path = typer.Option(Path("out/train-coarse"), help="Checkpoints and the cached pools (resumable)."),
     log_file: Path = typer.Option(None, help="Also append JSON lines of progress here."),
@@ -53,6 +59,12 @@ def train_coarse(
         raise typer.BadParameter(f"--sampling must be random or fps, got {sampling!r}")
     if train_head not in ("dcp", "robust"):
         raise typer.BadParameter(f"--train-head must be dcp or robust, got {train_head!r}")
+    try:
+        radii = tuple(float(r) for r in shape_radii.split(",")) if shape_radii else ()
+    except ValueError:
+        raise typer.BadParameter(f"--shape-radii takes R1,R2,... (numbers), got {shape_radii!r}") from None
+    if any(not 0 < r <= 1 for r in radii):
+        raise typer.BadParameter(f"--shape-radii: each is a fraction of the part's extent in (0, 1], got {radii}")
     weights = {}
     for item in family_weight or []:
         fam, _, w = item.partition("=")
@@ -66,7 +78,7 @@ def train_coarse(
         raise typer.BadParameter(str(e.errors()[0]["msg"]), param_hint="--family-weight") from None
     cfg = TrainConfig(
         data=data,
-        net=TrainConfig().net.model_copy(update={"attention": attention}),
+        net=TrainConfig().net.model_copy(update={"attention": attention, "shape_radii": radii}),
         name=name or ("edcp-v2" if attention == "efficient" else "dcpv2-v2"),
         minutes=minutes,
         steps=steps,

@@ -33,6 +33,53 @@ class NetConfig(Config):
     heads: int = Field(4, ge=1)
     ff_dims: int = Field(1024, ge=8, description="feed-forward width in the Transformer block")
     groups: int = Field(8, ge=1, description="GroupNorm groups (per-sample statistics: no batch-size dependence)")
+    shape_radii: tuple[float, ...] = Field(
+        (),
+        description="radii (fractions of the pair's extent) at which each point's local shape in the dense scan "
+        "(`local_shape`) joins its xyz as EdgeConv input; () = xyz alone, as DCP",
+    )
+
+    @property
+    def shape_channels(self) -> int:
+        return SHAPE_FEATURES * len(self.shape_radii)
+
+
+# Per radius: surface variation, planarity, linearity (`local_shape`).
+SHAPE_FEATURES = 3
+# The dense scan the shape features are read from is this many points drawn at random, whatever the scan's density
+# (the weights' `shape_reference_points`: their pool's points per view), so a 200k-point scan gives the network
+# the shapes it learnt; weights that record none were trained on the default pool's 4,000.
+SHAPE_REFERENCE_POINTS = 4000
+
+
+def shape_extent(source: np.ndarray, target: np.ndarray) -> float:
+    """The length the shape radii are fractions of: the larger cloud's largest distance from its own centroid."""
+    return float(max(np.linalg.norm(c - c.mean(axis=0), axis=1).max() for c in (source, target)))
+
+
+def local_shape(points: np.ndarray, radii_mm) -> np.ndarray:
+    """(N, 3 x len(radii)) rigid-invariant shape of each point's neighbourhood within each radius (mm).
+
+    The eigenvalues l0 <= l1 <= l2 of the neighbourhood's covariance give surface variation sqrt(3 l0 / sum) (0 on
+    a plane, 1 isotropic; the root spreads the small values that edges and holes give), planarity (l1 - l0) / l2
+    and linearity (l2 - l1) / l2: what a bolt hole, a rib's edge or a boss looks like at a scale the network's 640
+    points cannot resolve. A neighbourhood of fewer than 3 points reads 0."""
+    import open3d as o3d  # here: the network itself needs only torch
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    out = []
+    for r in radii_mm:
+        cloud.estimate_covariances(o3d.geometry.KDTreeSearchParamRadius(float(r)))
+        lam = np.clip(np.nan_to_num(np.linalg.eigvalsh(np.asarray(cloud.covariances))), 0.0, None)
+        total, top = lam.sum(axis=1), lam[:, 2]
+        ok = top > 1e-12 * max(float(r) ** 2, 1e-30)
+        safe_total, safe_top = np.where(ok, total, 1.0), np.where(ok, top, 1.0)
+        out += [
+            np.where(ok, np.sqrt(3 * lam[:, 0] / safe_total), 0.0),
+            np.where(ok, (lam[:, 1] - lam[:, 0]) / safe_top, 0.0),
+            np.where(ok, (lam[:, 2] - lam[:, 1]) / safe_top, 0.0),
+        ]
+    return np.stack(out, axis=1).astype(np.float32) if out else np.zeros((len(points), 0), np.float32)
 
 
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -43,7 +90,7 @@ def knn(x: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def edge_features(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """EdgeConv input (B, 6, N, k): cat(x_j - x_i, x_i) over each point's neighbours j."""
+    """EdgeConv input (B, 2C, N, k): cat(x_j - x_i, x_i) over each point's neighbours j, for x (B, C, N)."""
     B, C, N = x.shape
     k = idx.shape[-1]
     xt = x.transpose(1, 2)  # (B, N, C)
@@ -59,7 +106,7 @@ class DGCNN(nn.Module):
     def __init__(self, cfg: NetConfig):
         super().__init__()
         self.k = cfg.k
-        layers, c_in = [], 6
+        layers, c_in = [], 2 * (3 + cfg.shape_channels)
         for c in cfg.edge_dims:
             layers.append(
                 nn.Sequential(nn.Conv2d(c_in, c, 1, bias=False), nn.GroupNorm(cfg.groups, c), nn.LeakyReLU(0.2))
@@ -73,7 +120,8 @@ class DGCNN(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = edge_features(x, knn(x, self.k))
+        """x (B, 3 + shape channels, N); the graph is built on xyz alone."""
+        h = edge_features(x, knn(x[:, :3], self.k))
         pooled = []
         for layer in self.edge:
             h = layer(h)
@@ -318,6 +366,8 @@ class EfficientDCP(nn.Module):
     def forward(self, src: torch.Tensor, tgt: torch.Tensor, head: HeadConfig | None = None):
         """src (B, 3, N), tgt (B, 3, M) in the unit sphere -> R (B, 3, 3), t (B, 3), scores (B, N, M).
 
+        With `cfg.shape_radii` each cloud carries its points' `local_shape` as channels after xyz, (B, 3 + F, N).
+
         `head` None is DCP's head (the base run's training head); a HeadConfig is the inference head, which training
         can also differentiate (`TrainConfig.train_head`, as the v3 fine-tune did).
         """
@@ -328,8 +378,8 @@ class EfficientDCP(nn.Module):
         logits = e_src @ e_tgt.transpose(1, 2) / e_src.shape[-1] ** 0.5
         head = head or DCP_HEAD
         scores = torch.softmax(logits / head.temperature, dim=-1)
-        corr = scores @ tgt.transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
-        R, t = robust_procrustes(src.transpose(1, 2), corr, scores.max(dim=-1).values, head)
+        corr = scores @ tgt[:, :3].transpose(1, 2)  # soft pointer: each source point's expected match (B, N, 3)
+        R, t = robust_procrustes(src[:, :3].transpose(1, 2), corr, scores.max(dim=-1).values, head)
         return R, t, scores
 
 
@@ -368,16 +418,26 @@ def denormalise_T(T_norm: np.ndarray, frame) -> np.ndarray:
 def subsample(points: np.ndarray, n: int, rng: np.random.Generator, method: str = "random") -> np.ndarray:
     """n points of a cloud: random (with replacement only if the cloud is smaller) or farthest-point."""
     points = np.asarray(points, dtype=np.float64)
+    return points[subsample_index(points, n, rng, method)]
+
+
+def subsample_index(points: np.ndarray, n: int, rng: np.random.Generator, method: str = "random") -> np.ndarray:
+    """The indices of `subsample`'s n points (the same draw from the same rng)."""
     if len(points) == 0:
         raise ValueError("cannot subsample an empty cloud")
     if method == "fps" and len(points) > n:
-        pre = points[rng.choice(len(points), min(len(points), 8 * n), replace=False)]
-        return farthest_point_sample(pre, n, int(rng.integers(len(pre))))
-    return points[rng.choice(len(points), n, replace=len(points) < n)]
+        pre = rng.choice(len(points), min(len(points), 8 * n), replace=False)
+        return pre[farthest_point_index(np.asarray(points, dtype=np.float64)[pre], n, int(rng.integers(len(pre))))]
+    return rng.choice(len(points), n, replace=len(points) < n)
 
 
 def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Greedy farthest-point subsampling to n points (O(n N)).
+    """Greedy farthest-point subsampling to n points (O(n N))."""
+    return points[farthest_point_index(points, n, start)]
+
+
+def farthest_point_index(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """The indices of `farthest_point_sample`'s points.
 
     Coordinates as rows and buffers reused: 8x faster than per-point norms, which training (8 clouds a step) needs."""
     P = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
@@ -393,7 +453,7 @@ def farthest_point_sample(points: np.ndarray, n: int, start: int = 0) -> np.ndar
         np.add(diff[0], diff[1], out=d_new)
         np.add(d_new, diff[2], out=d_new)
         np.minimum(d, d_new, out=d)
-    return points[chosen]
+    return chosen
 
 
 # Three passes, the first pass's pose where the third still turned it by more than 2 deg: chosen on the 50
@@ -430,11 +490,23 @@ class CoarseModel:
     ) -> tuple[np.ndarray, np.ndarray]:
         """The points `predict` gives the network (mm): `n_points` of each cloud (None: as trained), drawn by
         `sampling` (None: as trained) from `rng` (a seed: predict's `seed`)."""
+        return self._inputs(source, target, n_points, sampling, rng)[:2]
+
+    def _inputs(self, source, target, n_points, sampling, rng):
+        """`inputs`, and each point's `local_shape` channels (None for a network on xyz alone)."""
         source, target = _check_cloud(source, "source"), _check_cloud(target, "target")
         n = n_points or int(self.metadata.get("n_points", 1024))
         sampling = sampling or self.sampling
         rng = np.random.default_rng(rng)
-        return subsample(source, n, rng, sampling), subsample(target, n, rng, sampling)
+        radii = self.net.cfg.shape_radii
+        if not radii:
+            return subsample(source, n, rng, sampling), subsample(target, n, rng, sampling), None, None
+        # The shapes are read from a reference of the density the network was trained on, its points drawn from it.
+        n_ref = int(self.metadata.get("shape_reference_points", SHAPE_REFERENCE_POINTS))
+        ref_s, ref_t = (c[rng.choice(len(c), min(len(c), n_ref), replace=False)] for c in (source, target))
+        radii_mm = np.asarray(radii) * shape_extent(ref_s, ref_t)
+        i_s, i_t = subsample_index(ref_s, n, rng, sampling), subsample_index(ref_t, n, rng, sampling)
+        return ref_s[i_s], ref_t[i_t], local_shape(ref_s, radii_mm)[i_s], local_shape(ref_t, radii_mm)[i_t]
 
     def predict(
         self,
@@ -468,14 +540,15 @@ class CoarseModel:
         """
         centre = centre or self.metadata.get("centre", "per_cloud")
         rng = np.random.default_rng(seed)
-        src, tgt = self.inputs(source, target, n_points, sampling, rng)
+        src, tgt, f_src, f_tgt = self._inputs(source, target, n_points, sampling, rng)
         T = np.eye(4) if T_init is None else np.asarray(T_init, dtype=np.float64)
         T_first, step_deg = T, 0.0
         for k in range(max(1, iterations)):
             s_n, t_n, frame = normalise_pair(se3.apply(T, src), tgt, centre)
             with torch.no_grad(), torch_threads(threads):
-                s_t, t_t = _as_tensor(s_n), _as_tensor(t_n)
+                s_t, t_t = _as_tensor(s_n, f_src), _as_tensor(t_n, f_tgt)
                 R, t, scores = self.net(s_t, t_t, head or HeadConfig())
+                s_t, t_t = s_t[:, :3], t_t[:, :3]
                 R, t = consensus_pose(s_t[0].T, t_t[0].T, scores[0], R[0], t[0], consensus or ConsensusConfig(), rng)
             T_step = denormalise_T(se3.make_T(R.double().numpy(), t.double().numpy()), frame)
             T = se3.compose(T_step, T)
@@ -499,8 +572,10 @@ def torch_threads(n: int | None):
         torch.set_num_threads(before)
 
 
-def _as_tensor(points: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(points.T, dtype=np.float32))[None]
+def _as_tensor(points: np.ndarray, shape: np.ndarray | None = None) -> torch.Tensor:
+    """(1, 3 [+ F], N) for the network: xyz, then the points' shape channels if it reads them."""
+    x = points if shape is None else np.concatenate([points, shape], axis=1)
+    return torch.from_numpy(np.ascontiguousarray(x.T, dtype=np.float32))[None]
 
 
 def _check_cloud(points, name: str) -> np.ndarray:
@@ -542,6 +617,21 @@ def save_coarse_model(path: str | Path, net: EfficientDCP, metadata: dict, half:
     json_tmp.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     json_tmp.replace(json_path)
     return version
+
+
+def widen_to(net: EfficientDCP, state: dict[str, torch.Tensor], cfg: NetConfig) -> EfficientDCP:
+    """Load `state` (a network on xyz alone, otherwise `net.cfg`) into `net`, which also reads shape channels.
+
+    The first EdgeConv's new input columns start at zero, so the widened network predicts exactly what `state`
+    did until a fine-tune teaches it to read them."""
+    if cfg.shape_radii or cfg.model_copy(update={"shape_radii": net.cfg.shape_radii}) != net.cfg:
+        raise ValueError(f"cannot widen a network {cfg} to {net.cfg}: only shape channels may be added")
+    key, F = "embed.edge.0.0.weight", net.cfg.shape_channels
+    old = state[key]
+    new = torch.zeros(old.shape[0], 2 * (3 + F), *old.shape[2:], dtype=old.dtype)
+    new[:, :3], new[:, 3 + F : 6 + F] = old[:, :3], old[:, 3:6]  # edge_features' (x_j - x_i, x_i) xyz columns
+    net.load_state_dict({**state, key: new})
+    return net
 
 
 def load_coarse_model(path: str | Path | None = None) -> CoarseModel:

@@ -28,10 +28,13 @@ from registration.coarse.model import (
     HeadConfig,
     NetConfig,
     load_coarse_model,
+    local_shape,
     normalise_pair,
     normalise_T,
     save_coarse_model,
-    subsample,
+    shape_extent,
+    subsample_index,
+    widen_to,
 )
 from registration.config import Config
 
@@ -175,24 +178,42 @@ def pose_sample(
     rng: np.random.Generator,
     subsample_rng: np.random.Generator | None = None,
     sampling: str = "random",
+    shapes: tuple[np.ndarray, np.ndarray] | None = None,
 ):
     """A fresh table-1 training sample from a base pair: (src_n, tgt_n, T_norm) in the unit sphere.
 
     `subsample_rng` draws the points apart from the pose, so one pose can be sampled at two point counts (scoring
-    networks trained at different counts on the same poses); None draws both from `rng` (the training stream)."""
+    networks trained at different counts on the same poses); None draws both from `rng` (the training stream).
+    `shapes`: the base pair's per-point `local_shape` (`pool_shapes`), appended to the drawn points' xyz (they are
+    rigid- and scale-invariant, so the pose and the part scale leave them as they are)."""
     sub = subsample_rng or rng
     s = float(rng.uniform(*data.scale_range))
     c = target.mean(axis=0)
     # subsample's random draw is the one this made before `sampling` existed, so earlier runs' streams are unchanged.
-    src = (subsample(aligned, n, sub, sampling) - c) * s + c
-    tgt = (subsample(target, n, sub, sampling) - c) * s + c
+    i_src, i_tgt = subsample_index(aligned, n, sub, sampling), subsample_index(target, n, sub, sampling)
+    src = (aligned[i_src] - c) * s + c
+    tgt = (target[i_tgt] - c) * s + c
     R = se3.random_rotation_per_axis(rng, data.max_rotation_deg)
     t = rng.uniform(-data.max_translation_mm, data.max_translation_mm, 3)
     cs = src.mean(axis=0)
     T = se3.make_T(R, cs + t - R @ cs)  # rotate about the source centroid, then shift (as make_pair does)
     src = se3.apply(se3.invert(T), src)
     s_n, t_n, frame = normalise_pair(src, tgt, data.centre)
+    if shapes is not None:
+        s_n, t_n = np.concatenate([s_n, shapes[0][i_src]], axis=1), np.concatenate([t_n, shapes[1][i_tgt]], axis=1)
     return s_n, t_n, normalise_T(T, frame)
+
+
+def pool_shapes(pool: list, radii: tuple[float, ...], progress=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each base pair's per-point `local_shape` at `radii` (fractions of the pair's `shape_extent`), as inference
+    reads them from a scan of the pool's density."""
+    out = []
+    for aligned, target in pool:
+        radii_mm = np.asarray(radii) * shape_extent(aligned, target)
+        out.append((local_shape(aligned, radii_mm), local_shape(target, radii_mm)))
+        if progress:
+            progress(1)
+    return out
 
 
 def batch(samples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -214,8 +235,8 @@ def dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, corr_weight: float = 0.0, corr_
     parts = {"rot": float(l_r.detach()), "trans": float(l_t.detach())}
     if corr_weight > 0:
         with torch.no_grad():
-            true_pos = (R_gt @ src + t_gt[..., None]).transpose(1, 2)  # (B, N, 3)
-            d, j = torch.cdist(true_pos, tgt.transpose(1, 2)).min(dim=-1)
+            true_pos = (R_gt @ src[:, :3] + t_gt[..., None]).transpose(1, 2)  # (B, N, 3); shape channels after xyz
+            d, j = torch.cdist(true_pos, tgt[:, :3].transpose(1, 2)).min(dim=-1)
             mask = (d < corr_radius).float()
         logp = torch.log(scores.gather(-1, j[..., None])[..., 0].clamp_min(1e-9))
         l_c = -(logp * mask).sum() / mask.sum().clamp_min(1.0)
@@ -300,17 +321,26 @@ def train(
             ),
         )
     train_pool, val_pool = pools
+    radii = cfg.net.shape_radii
+    train_shapes = pool_shapes(train_pool, radii) if radii else [None] * len(train_pool)
+    val_shapes = pool_shapes(val_pool, radii) if radii else [None] * len(val_pool)
     pool_seconds = time.time() - t_pool
     val_rng = np.random.default_rng([cfg.seed, 7])
-    val = [pose_sample(a, t, cfg.data, cfg.n_points, val_rng, sampling=cfg.sampling) for a, t in val_pool]
+    val = [
+        pose_sample(a, t, cfg.data, cfg.n_points, val_rng, sampling=cfg.sampling, shapes=sh)
+        for (a, t), sh in zip(val_pool, val_shapes, strict=True)
+    ]
 
     net = EfficientDCP(cfg.net)
     init_version = None
     if cfg.init_weights:
         init = load_coarse_model(cfg.init_weights)
-        if init.net.cfg != cfg.net:
+        if init.net.cfg == cfg.net:
+            net.load_state_dict(init.net.state_dict())
+        elif not init.net.cfg.shape_radii and init.net.cfg.model_copy(update={"shape_radii": radii}) == cfg.net:
+            widen_to(net, init.net.state_dict(), init.net.cfg)  # starts as the xyz network, shape columns at zero
+        else:
             raise ValueError(f"{cfg.init_weights}: its network {init.net.cfg} is not this run's {cfg.net}")
-        net.load_state_dict(init.net.state_dict())
         init_version = init.version
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     rng = np.random.default_rng([cfg.seed, 1])
@@ -353,7 +383,10 @@ def train(
         if n_hard:
             picks[:n_hard] = rng.choice(len(train_pool), size=n_hard, p=hard_weights(state["pair_err_deg"]))
         src, tgt, R_gt, t_gt = batch(
-            [pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng, sampling=cfg.sampling) for i in picks]
+            [
+                pose_sample(*train_pool[i], cfg.data, cfg.n_points, rng, sampling=cfg.sampling, shapes=train_shapes[i])
+                for i in picks
+            ]
         )
         R, t, scores = net(src, tgt, cfg.train_head)
         loss, parts = dcp_loss(R, t, scores, src, tgt, R_gt, t_gt, cfg.corr_weight, cfg.corr_radius)
@@ -389,6 +422,7 @@ def train(
         "train_config": cfg.model_dump(mode="json"),
         "n_points": cfg.n_points,
         "sampling": cfg.sampling,
+        "shape_reference_points": cfg.data.points_per_view,  # the density inference reads shapes at
         "centre": cfg.data.centre,
         "data_seed": cfg.seed,
         "init_version": init_version,  # a fine-tune's starting weights (their file may since have been replaced)
