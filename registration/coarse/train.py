@@ -204,15 +204,13 @@ def pose_sample(
     return s_n, t_n, normalise_T(T, frame)
 
 
-def pool_shapes(pool: list, radii: tuple[float, ...], progress=None) -> list[tuple[np.ndarray, np.ndarray]]:
+def pool_shapes(pool: list, radii: tuple[float, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Each base pair's per-point `local_shape` at `radii` (fractions of the pair's `shape_extent`), as inference
     reads them from a scan of the pool's density."""
     out = []
     for aligned, target in pool:
         radii_mm = np.asarray(radii) * shape_extent(aligned, target)
         out.append((local_shape(aligned, radii_mm), local_shape(target, radii_mm)))
-        if progress:
-            progress(1)
     return out
 
 
@@ -337,7 +335,7 @@ def train(
         init = load_coarse_model(cfg.init_weights)
         if init.net.cfg == cfg.net:
             net.load_state_dict(init.net.state_dict())
-        elif not init.net.cfg.shape_radii and init.net.cfg.model_copy(update={"shape_radii": radii}) == cfg.net:
+        elif init.net.cfg == cfg.net.model_copy(update={"shape_radii": ()}):
             widen_to(net, init.net.state_dict(), init.net.cfg)  # starts as the xyz network, shape columns at zero
         else:
             raise ValueError(f"{cfg.init_weights}: its network {init.net.cfg} is not this run's {cfg.net}")
