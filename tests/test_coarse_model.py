@@ -396,6 +396,9 @@ def test_train_coarse_cli_trains_through_the_chosen_head_and_refuses_an_unknown_
     assert bad.exit_code != 0 and "--val-pairs" in bad.output and "Traceback" not in bad.output
     bad = CliRunner().invoke(app, [*args, "--family-weight", "pump=2"])
     assert bad.exit_code != 0 and "families are" in bad.output and "Traceback" not in bad.output
+    for radii in ("0.05,big", "0.05,1.5"):
+        bad = CliRunner().invoke(app, [*args, "--shape-radii", radii])
+        assert bad.exit_code != 0 and "--shape-radii" in bad.output and "Traceback" not in bad.output
 
 
 def test_a_weighted_pool_draws_its_families_in_proportion_and_the_default_pool_is_unchanged():
