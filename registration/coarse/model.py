@@ -79,7 +79,14 @@ def local_shape(points: np.ndarray, radii_mm) -> np.ndarray:
             np.where(ok, (lam[:, 1] - lam[:, 0]) / safe_top, 0.0),
             np.where(ok, (lam[:, 2] - lam[:, 1]) / safe_top, 0.0),
         ]
-    return np.stack(out, axis=1).astype(np.float32) if out else np.zeros((len(points), 0), np.float32)
+    return np.stack(out, axis=1).astype(np.float32)
+
+
+def pair_shapes(source: np.ndarray, target: np.ndarray, radii) -> tuple[np.ndarray, np.ndarray]:
+    """Both clouds' `local_shape` at `radii` (fractions of the pair's `shape_extent`): one radius in mm for both, so
+    their shapes compare. Training's pool and inference read them by this one function."""
+    radii_mm = np.asarray(radii) * shape_extent(source, target)
+    return local_shape(source, radii_mm), local_shape(target, radii_mm)
 
 
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -504,9 +511,9 @@ class CoarseModel:
         # The shapes are read from a reference of the density the network was trained on, its points drawn from it.
         n_ref = int(self.metadata.get("shape_reference_points", SHAPE_REFERENCE_POINTS))
         ref_s, ref_t = (c[rng.choice(len(c), min(len(c), n_ref), replace=False)] for c in (source, target))
-        radii_mm = np.asarray(radii) * shape_extent(ref_s, ref_t)
         i_s, i_t = subsample_index(ref_s, n, rng, sampling), subsample_index(ref_t, n, rng, sampling)
-        return ref_s[i_s], ref_t[i_t], local_shape(ref_s, radii_mm)[i_s], local_shape(ref_t, radii_mm)[i_t]
+        f_s, f_t = pair_shapes(ref_s, ref_t, radii)
+        return ref_s[i_s], ref_t[i_t], f_s[i_s], f_t[i_t]
 
     def predict(
         self,
@@ -624,7 +631,7 @@ def widen_to(net: EfficientDCP, state: dict[str, torch.Tensor], cfg: NetConfig) 
 
     The first EdgeConv's new input columns start at zero, so the widened network predicts exactly what `state`
     did until a fine-tune teaches it to read them."""
-    if cfg.shape_radii or cfg.model_copy(update={"shape_radii": net.cfg.shape_radii}) != net.cfg:
+    if cfg != net.cfg.model_copy(update={"shape_radii": ()}):
         raise ValueError(f"cannot widen a network {cfg} to {net.cfg}: only shape channels may be added")
     key, F = "embed.edge.0.0.weight", net.cfg.shape_channels
     old = state[key]

@@ -28,11 +28,10 @@ from registration.coarse.model import (
     HeadConfig,
     NetConfig,
     load_coarse_model,
-    local_shape,
     normalise_pair,
     normalise_T,
+    pair_shapes,
     save_coarse_model,
-    shape_extent,
     subsample_index,
     widen_to,
 )
@@ -205,13 +204,8 @@ def pose_sample(
 
 
 def pool_shapes(pool: list, radii: tuple[float, ...]) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Each base pair's per-point `local_shape` at `radii` (fractions of the pair's `shape_extent`), as inference
-    reads them from a scan of the pool's density."""
-    out = []
-    for aligned, target in pool:
-        radii_mm = np.asarray(radii) * shape_extent(aligned, target)
-        out.append((local_shape(aligned, radii_mm), local_shape(target, radii_mm)))
-    return out
+    """Each base pair's per-point `pair_shapes`, as inference reads them from a scan of the pool's density."""
+    return [pair_shapes(aligned, target, radii) for aligned, target in pool]
 
 
 def batch(samples) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
